@@ -30,6 +30,8 @@ PATHS = {  # name -> (conv_impl, compute_dtype)
     "flax-f32": ("flax", "float32"),
     "matmul-f32": ("matmul", "float32"),
     "matmul-bf16": ("matmul", "bfloat16"),
+    "gemm-f32": ("gemm", "float32"),
+    "gemm-bf16": ("gemm", "bfloat16"),
 }
 
 
@@ -92,7 +94,7 @@ def main(argv=None):
       ms = _median_ms(rep_step, a.repeats)
       rows.append((c, path, ms))
       print(f"  C={c} {path:12s} representation_update {ms:9.1f} ms", flush=True)
-      if c == 1 and path in ("matmul-f32", "matmul-bf16") and path not in act_ms:
+      if c == 1 and path != "flax-f32" and (path, 1) not in act_ms:
         params = box["s"].params
         for b in (1, 8):
           obs = rng.integers(0, 256, (b, 96, 96, c), dtype=np.uint8)

@@ -11,6 +11,8 @@ from typing import Any, Mapping
 
 import ml_collections
 
+from lfa_jax import layers
+
 VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
 
 
@@ -41,7 +43,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.net.channels = (32, 64, 128, 256)
   # Hidden width of the predictor, actor, critic and Q MLPs.
   c.net.hidden = 256
-  # Conv implementation: 'flax' (nn.Conv / nn.ConvTranspose) or 'matmul' (same function, fast on CPU).
+  # Conv implementation: 'flax' (nn.Conv / nn.ConvTranspose), 'matmul' or 'gemm' (same function, fast on CPU).
   c.net.conv_impl = "matmul"
   # Dtype of conv/matmul compute; params stay float32. 'float32' or 'bfloat16'.
   c.net.compute_dtype = "float32"
@@ -169,8 +171,8 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
   if "variant" in config and config["variant"] not in VARIANTS:
     raise ValueError(f"unknown variant '{config['variant']}'; expected one of {VARIANTS}")
   net = config.get("net", {})
-  if net.get("conv_impl", "matmul") not in ("flax", "matmul"):
-    raise ValueError(f"net.conv_impl must be 'flax' or 'matmul', got {net['conv_impl']!r}")
+  if net.get("conv_impl", "matmul") not in layers.IMPLS:
+    raise ValueError(f"net.conv_impl must be one of {layers.IMPLS}, got {net['conv_impl']!r}")
   if net.get("compute_dtype", "float32") not in ("float32", "bfloat16"):
     raise ValueError(f"net.compute_dtype must be 'float32' or 'bfloat16', got {net['compute_dtype']!r}")
   loss = config.get("loss", {})
