@@ -15,6 +15,12 @@ the Box bounds; the unclipped action is stored, since its logp is the one PPO
 needs) and feeds back prev_mu <- mu and prev_action <- action per env. At an
 episode start is_first is True, and the act_fn sets zhat = mu.
 
+Recurrent predictors (variant rnn_pred). With `carry_dim > 0` the actor also
+keeps a float32 carry [N, carry_dim] per env, calls
+act_fn(..., key, carry=carry[n]) and stores the returned `ActOutput.carry` for
+the env's next step (and for the bootstrap of its true final observation).
+It never resets the carry itself: act_fn zeroes it where is_first is True.
+
 Acting overlaps simulation: the N envs form `env_groups` contiguous groups, and
 while the workers step one group the actor runs act_fn on another.
 
@@ -68,6 +74,7 @@ class ActOutput(NamedTuple):
   value: Any  # f32[n]
   mu: Any  # f32[n, D]
   zhat: Any  # f32[n, D]
+  carry: Any = None  # f32[n, carry_dim] with a recurrent predictor; None otherwise
 
 
 class ActorTiming(NamedTuple):
@@ -273,6 +280,8 @@ class Actor:
     mode: 'sync' (`collect`) or 'pipelined' (`update_params` / `get`).
     queue_size: finished rollouts the pipelined thread may hold ahead.
     latent_dim: D, the width of prev_mu.
+    carry_dim: width of the recurrent carry act_fn takes and returns (rnn_pred:
+      `lfa_jax.networks.carry_dim(config)`); 0 for a feedforward act_fn.
     env_groups: groups of envs stepped while acting on another; None picks 2
       when N is even and stepping can overlap acting (worker processes or
       env_thread), else 1. Must divide N.
@@ -282,7 +291,8 @@ class Actor:
   def __init__(self, env_fns: Sequence[EnvFn], act_fn: Callable, rollout_len: int, *,
                num_workers: int = 1, env_thread: bool = True, seed: int = 0, mode: str = "sync",
                queue_size: int = 1,
-               latent_dim: int = 32, env_groups: Optional[int] = None, start_method: str = "spawn",
+               latent_dim: int = 32, carry_dim: int = 0, env_groups: Optional[int] = None,
+               start_method: str = "spawn",
                shared_memory: bool = True, step_timeout: float = 60.0, max_restarts: int = 100):
     if mode not in ("sync", "pipelined"):
       raise ValueError(f"mode must be 'sync' or 'pipelined', got {mode!r}")
@@ -300,6 +310,7 @@ class Actor:
     self.num_envs = num_envs
     self.mode = mode
     self.latent_dim = int(latent_dim)
+    self.carry_dim = int(carry_dim)
     self._rng = np.random.default_rng(seed)
     size = num_envs // env_groups
     self._groups = [(g * size, (g + 1) * size) for g in range(env_groups)]
@@ -314,6 +325,7 @@ class Actor:
     self._is_first = np.ones(num_envs, bool)
     self._prev_mu = np.zeros((num_envs, self.latent_dim), np.float32)
     self._prev_action = np.zeros((num_envs, *self.action_spec.shape), self.action_spec.dtype)
+    self._carry = np.zeros((num_envs, self.carry_dim), np.float32)  # act_fn's carry after the env's last step
     self._ep_return = np.zeros(num_envs, np.float64)
     self._ep_length = np.zeros(num_envs, np.int64)
     self._checked = False
@@ -335,6 +347,7 @@ class Actor:
       self._is_first[:] = True
       self._prev_mu[:] = 0
       self._prev_action[:] = 0
+      self._carry[:] = 0
       self._ep_return[:] = 0
       self._ep_length[:] = 0
     self._state = state
@@ -400,6 +413,8 @@ class Actor:
   def _check_output(self, out, n: int) -> None:
     spec, D = self.action_spec, self.latent_dim
     want = {"action": (n, *spec.shape), "logp": (n,), "value": (n,), "mu": (n, D), "zhat": (n, D)}
+    if self.carry_dim:
+      want["carry"] = (n, self.carry_dim)
     for name, shape in want.items():
       got = np.shape(getattr(out, name))
       if got != shape:
@@ -410,6 +425,12 @@ class Actor:
       raise TypeError(f"act_fn returned {np.asarray(out.action).dtype} actions for a "
                       f"{'continuous' if spec.continuous else 'discrete'} action space")
     self._checked = True
+
+  def _act_fn(self, params, obs, prev_mu, prev_action, is_first, noise, key, lo: int, hi: int):
+    """act_fn for envs [lo, hi), with their carry when the predictor is recurrent."""
+    if self.carry_dim:
+      return self.act_fn(params, obs, prev_mu, prev_action, is_first, noise, key, carry=self._carry[lo:hi])
+    return self.act_fn(params, obs, prev_mu, prev_action, is_first, noise, key)
 
   def _collect(self, params, noise_scale, key, version: int) -> Rollout:
     """One rollout with `params` (see Rollout)."""
@@ -435,11 +456,14 @@ class Actor:
       nonlocal act_s
       lo, hi = self._groups[g]
       tick = time.perf_counter()
-      out = self.act_fn(params, obs[t, lo:hi], self._prev_mu[lo:hi], self._prev_action[lo:hi],
-                        is_first[t, lo:hi], noise, keys[t * G + g])
-      out = ActOutput(*(np.asarray(getattr(out, f)) for f in ActOutput._fields))  # cheaper than device_get
+      out = self._act_fn(params, obs[t, lo:hi], self._prev_mu[lo:hi], self._prev_action[lo:hi],
+                         is_first[t, lo:hi], noise, keys[t * G + g], lo, hi)
+      fields = ActOutput._fields if self.carry_dim else ActOutput._fields[:-1]
+      out = ActOutput(*(np.asarray(getattr(out, f)) for f in fields))  # cheaper than device_get
       if not self._checked:
         self._check_output(out, hi - lo)
+      if self.carry_dim:  # the carry after step t: used by step t+1 and by the bootstrap at step t
+        self._carry[lo:hi] = out.carry
       action = np.asarray(out.action, spec.dtype)
       self.vec.step_async(to_env_actions(spec, action), lo, hi)
       actions[t, lo:hi], logp[t, lo:hi], values[t, lo:hi] = action, out.logp, out.value
@@ -456,8 +480,8 @@ class Actor:
       cut = res.truncated & ~res.terminated & ~res.crashed
       if cut.any():  # bootstrap from the true final observation
         tick = time.perf_counter()
-        out = self.act_fn(params, res.final_obs, mu[t, lo:hi], actions[t, lo:hi],
-                          np.zeros(hi - lo, bool), noise, keys[t * G + g])
+        out = self._act_fn(params, res.final_obs, mu[t, lo:hi], actions[t, lo:hi],
+                           np.zeros(hi - lo, bool), noise, keys[t * G + g], lo, hi)
         final_values[t, lo:hi][cut] = np.asarray(out.value)[cut]
         act_s += time.perf_counter() - tick
       self._prev_mu[lo:hi], self._prev_action[lo:hi] = mu[t, lo:hi], actions[t, lo:hi]
@@ -480,8 +504,8 @@ class Actor:
           if t + 1 < T:
             act(g, t + 1)
       tick = time.perf_counter()
-      last = [self.act_fn(params, self._obs[lo:hi], self._prev_mu[lo:hi], self._prev_action[lo:hi],
-                          self._is_first[lo:hi], noise, keys[T * G + g])
+      last = [self._act_fn(params, self._obs[lo:hi], self._prev_mu[lo:hi], self._prev_action[lo:hi],
+                           self._is_first[lo:hi], noise, keys[T * G + g], lo, hi)
               for g, (lo, hi) in enumerate(self._groups)]
       last_value = np.concatenate([np.asarray(out.value, np.float32) for out in last])
       act_s += time.perf_counter() - tick

@@ -18,6 +18,7 @@ def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequen
   `env_fn(seed)` builds an environment; `act_fn` is `learner.make_act_fn(deterministic=True)`.
   All episodes step together (one act call a step, batch K); finished ones are masked.
   `on_frame(k, obs, out)` is called for episode 0 at each step (for videos).
+  With an LSTM predictor (rnn_pred) the carry is threaded through act_fn like prev_mu.
   """
   envs = [env_fn(int(s)) for s in seeds]
   k = len(envs)
@@ -30,10 +31,11 @@ def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequen
     prev_action = jnp.zeros((k,) if spec.action.discrete else (k, spec.action.size),
                             jnp.int32 if spec.action.discrete else jnp.float32)
     is_first = np.ones(k, bool)
+    carry = {"carry": nets.initial_carry(spec, k)} if spec.recurrent else {}
     key = jax.random.PRNGKey(0)  # unused by the deterministic policy
     zero = jnp.float32(0.0)
     for _ in range(max_steps):
-      out = act_fn(params, obs, prev_mu, prev_action, is_first, zero, key)
+      out = act_fn(params, obs, prev_mu, prev_action, is_first, zero, key, **carry)
       actions = np.asarray(out.action)
       if on_frame is not None and not done[0]:
         on_frame(0, obs[0], jax.tree_util.tree_map(lambda a: np.asarray(a)[0], out))
@@ -50,6 +52,8 @@ def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequen
       if done.all():
         break
       prev_mu, prev_action, is_first = out.mu, out.action, np.zeros(k, bool)
+      if spec.recurrent:
+        carry = {"carry": out.carry}
     return returns
   finally:
     for env in envs:

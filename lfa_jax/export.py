@@ -108,9 +108,11 @@ class _VideoRecorder:
     spec = params.spec
 
     @jax.jit
-    def panels(params, obs, mu, action):
+    def panels(params, obs, mu, action, carry):
       recon = nets.decode(params, mu[None])[0]
-      if spec.use_predictor:
+      if spec.recurrent:  # one LSTM step from the carry after this step, on (mu_t, a_t)
+        pred = nets.decode(params, nets.predict_step(params, carry[None], mu[None], action[None])[1])[0]
+      elif spec.use_predictor:
         pred = nets.decode(params, nets.predict(params, mu[None], action[None]))[0]
       else:
         pred = jnp.zeros_like(recon)
@@ -119,7 +121,8 @@ class _VideoRecorder:
     self._panels = panels
 
   def add(self, k, obs, out) -> None:
-    recon, pred = self._panels(self.params, obs, jnp.asarray(out.mu), jnp.asarray(out.action))
+    carry = jnp.asarray(out.carry) if self.params.spec.recurrent else None
+    recon, pred = self._panels(self.params, obs, jnp.asarray(out.mu), jnp.asarray(out.action), carry)
     row = np.concatenate([obs / 255.0, np.asarray(recon), np.asarray(pred)], axis=1)
     if row.shape[-1] == 1:
       row = np.repeat(row, 3, axis=-1)

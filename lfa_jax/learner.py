@@ -8,7 +8,8 @@ Two optimiser groups, each Adam(3e-4, 0.9, 0.999) with decoupled weight decay
 * `representation_update(state, batch, policy_batch)`: Stage 2, the joint loss.
 * `ppo_update(state, rollout)`: GAE, then `ppo_epochs` epochs of minibatches, all
   inside one `lax.scan`, on the latents stored at acting time.
-* `make_act_fn()`: the jitted acting function the host actor calls.
+* `make_act_fn()`: the jitted acting function the host actor calls. For rnn_pred it
+  also takes and returns the LSTM carry, which the actor threads per environment.
 
 Each step is one jit with the state donated. A step whose loss or gradients are
 not finite leaves params and optimiser state as they were and reports
@@ -65,6 +66,7 @@ class ActOutput(NamedTuple):
   value: jax.Array
   mu: jax.Array
   zhat: jax.Array
+  carry: Any = None  # rnn_pred: the LSTM carry after this step [N, carry_dim]; None otherwise
 
 
 def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation:
@@ -189,16 +191,27 @@ def _freeze(config: Mapping[str, Any]) -> dict:
   return {k: _freeze(v) if isinstance(v, Mapping) else v for k, v in config.items()}
 
 
-def _act(params: nets.Params, obs, prev_mu, prev_action, is_first, noise_scale, key, deterministic: bool):
+def _act(params: nets.Params, obs, prev_mu, prev_action, is_first, noise_scale, key, carry=None, *,
+         deterministic: bool):
   """Encode, estimate zhat = P(mu_{t-1}, a_{t-1}) (zhat = mu at an episode start), act.
 
   obs u8 [N, H, W, C]; prev_mu [N, D]; prev_action [N] or [N, A]; is_first bool [N];
   noise_scale f32 []. Continuous actions add N(0, noise_scale^2) exploration noise to the
   policy's sample; logp is the policy's log-density of that executed (unclipped) action.
+
+  rnn_pred: `carry` [N, carry_dim] is the LSTM carry returned by the previous step. The
+  LSTM reads (mu_{t-1}, a_{t-1}) from it and its estimate is zhat; at an episode start
+  the returned carry is zero (the LSTM has read nothing of this episode) and zhat = mu.
   """
   spec = params.spec
   mu, _ = nets.encode(params, obs)
-  if spec.use_predictor:
+  if spec.recurrent:
+    if carry is None:
+      raise ValueError("variant 'rnn_pred' acts with an LSTM carry: pass carry [N, carry_dim]")
+    stepped, pred = nets.predict_step(params, carry, prev_mu, prev_action)
+    carry = jnp.where(is_first[:, None], jnp.zeros_like(stepped), stepped)
+    zhat = jnp.where(is_first[:, None], mu, pred)
+  elif spec.use_predictor:
     zhat = jnp.where(is_first[:, None], mu, nets.predict(params, prev_mu, prev_action))
   else:
     zhat = mu
@@ -211,11 +224,15 @@ def _act(params: nets.Params, obs, prev_mu, prev_action, is_first, noise_scale, 
     action = nets.sample(dist, k_sample)
     if not spec.action.discrete:
       action = action + noise_scale * jax.random.normal(k_noise, action.shape)
-  return ActOutput(action, nets.log_prob(dist, action), nets.value(params, x), mu, zhat)
+  return ActOutput(action, nets.log_prob(dist, action), nets.value(params, x), mu, zhat,
+                   carry if spec.recurrent else None)
 
 
 def make_act_fn(deterministic: bool = False):
-  """Jitted `act(params, obs, prev_mu, prev_action, is_first, noise_scale, key) -> ActOutput`."""
+  """Jitted `act(params, obs, prev_mu, prev_action, is_first, noise_scale, key, carry=None) -> ActOutput`.
+
+  `carry` (and ActOutput.carry) only for rnn_pred; see `_act`.
+  """
   return jax.jit(functools.partial(_act, deterministic=deterministic))
 
 

@@ -73,6 +73,30 @@ def prediction_loss(params: nets.Params, mu_t: jax.Array, action_t: jax.Array, m
   return loss, {"pred/loss": loss}
 
 
+def sequence_prediction_loss(params: nets.Params, mu: jax.Array, actions: jax.Array, mask: jax.Array,
+                             stop_grad_target: bool = True):
+  """rnn_pred: masked MSE of the LSTM's estimates along replay sequences (truncated BPTT).
+
+  mu [B, L+1, D] posterior means of L+1 consecutive steps of one stream; actions [B, L]
+  or [B, L, A]; mask [B, L] is 0 where step j+1 is not the successor of step j in the
+  same episode. The LSTM reads (mu_j, a_j) for j < L and its estimate is compared with
+  mu_{j+1}. Its carry starts at zero and is reset before step j wherever pair j-1 is
+  masked (step j starts a new episode), so no estimate depends on another episode, and
+  the gradient flows back through at most L steps. The loss is the mean over unmasked
+  pairs of the squared error summed over latent dimensions, as in `prediction_loss`.
+  """
+  chex.assert_rank([mu, mask], [3, 2])
+  b, length = mask.shape
+  chex.assert_shape(mu, (b, length + 1, None))
+  mask = mask.astype(jnp.float32)
+  reset = jnp.concatenate([jnp.ones((b, 1), bool), mask[:, :-1] == 0], axis=1)
+  pred = nets.predict_sequence(params, mu[:, :-1], actions, reset)
+  target = jax.lax.stop_gradient(mu[:, 1:]) if stop_grad_target else mu[:, 1:]
+  err = jnp.sum((pred - target) ** 2, axis=-1)
+  loss = jnp.sum(err * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+  return loss, {"pred/loss": loss}
+
+
 # ----------------------------------------------------------------------------- GAE
 
 
@@ -163,6 +187,14 @@ class RepBatch(NamedTuple):
   mask: jax.Array
 
 
+class SeqRepBatch(NamedTuple):
+  """rnn_pred replay sequences: obs u8 [B, L+1, H, W, C]; actions [B, L] or [B, L, A]; mask [B, L] (see
+  `sequence_prediction_loss`)."""
+  obs: jax.Array
+  actions: jax.Array
+  mask: jax.Array
+
+
 class PolicyObsBatch(NamedTuple):
   """Rollout samples for the policy term: obs u8 [P, H, W, C]; zhat [P, D] as acted; the rest as PPOBatch."""
   obs: jax.Array
@@ -173,19 +205,30 @@ class PolicyObsBatch(NamedTuple):
   returns: jax.Array
 
 
-def representation_loss(params: nets.Params, batch: RepBatch, policy_batch: PolicyObsBatch | None,
+def representation_loss(params: nets.Params, batch: RepBatch | SeqRepBatch, policy_batch: PolicyObsBatch | None,
                         key: jax.Array, loss_cfg: Mapping[str, Any]):
   """L_VAE + pred_coef * L_pred + policy_coef * L_policy.
+
+  `batch` is a RepBatch of pairs, or for rnn_pred a SeqRepBatch of sequences: L_VAE then
+  covers every frame of the sequences and L_pred is `sequence_prediction_loss`.
 
   L_policy is the PPO loss of rollout samples with mu_t recomputed by the current encoder
   (zhat_t as acted, stop-gradient). Actor and critic are held fixed here: the policy term
   trains only the encoder; `ppo_update` trains the actor and critic. With
   `policy_batch=None` (Stage 1) the policy term is absent.
   """
-  vae, (metrics, mu_t) = vae_loss(params, batch.obs, key, loss_cfg["beta"], loss_cfg["recon"])
-  total = vae
-  metrics = dict(metrics)
-  if params.spec.use_predictor:
+  if params.spec.recurrent:
+    frames = batch.obs.reshape(-1, *batch.obs.shape[2:])
+    vae, (metrics, mu) = vae_loss(params, frames, key, loss_cfg["beta"], loss_cfg["recon"])
+    pred, pred_metrics = sequence_prediction_loss(params, mu.reshape(*batch.obs.shape[:2], -1), batch.actions,
+                                                  batch.mask, loss_cfg["stop_grad_target"])
+    total = vae + loss_cfg["pred_coef"] * pred
+    metrics = dict(metrics, **pred_metrics)
+  else:
+    vae, (metrics, mu_t) = vae_loss(params, batch.obs, key, loss_cfg["beta"], loss_cfg["recon"])
+    total = vae
+    metrics = dict(metrics)
+  if params.spec.use_predictor and not params.spec.recurrent:
     mu_tp1, _ = nets.encode(params, batch.next_obs)
     pred, pred_metrics = prediction_loss(params, mu_t, batch.actions, mu_tp1, batch.mask,
                                          loss_cfg["stop_grad_target"])

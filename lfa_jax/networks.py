@@ -8,8 +8,15 @@ architecture (`NetSpec`) rides along as a non-pytree field, so the functions
 need nothing but the params.
 
 Shapes: observations [B, 96, 96, C] (uint8 in [0, 255] or float in [0, 1]),
-latents [B, D], policy inputs [B, 2D] (joint) or [B, D] (nodp), continuous
-actions [B, A] float, discrete actions [B] int.
+latents [B, D], policy inputs [B, 2D] (joint, rnn_pred) or [B, D] (nodp),
+continuous actions [B, A] float, discrete actions [B] int.
+
+Variant rnn_pred swaps the feedforward predictor for a stack of LSTM cells
+(`LSTMPredictor`, params under the same `predictor` field). Its recurrent state
+is one flat array, the carry [B, spec.carry_dim] = [c_1, h_1, ..., c_L, h_L],
+so the host actor can thread it per environment like prev_mu. `predict_step`
+advances it by one (z_t, a_t); `predict_sequence` runs it along replay
+sequences with resets at episode starts.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ from lfa_jax import config as config_lib
 from lfa_jax.layers import ConvDown, ConvUp
 
 _LOG_2PI = float(np.log(2 * np.pi))
+# LSTM layers of the rnn_pred predictor (SPEC: a 2-layer LSTM).
+LSTM_LAYERS = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +80,9 @@ class NetSpec:
   use_predictor: bool = True
   q_head: bool = False
   init_log_std: float = -0.5
+  recurrent: bool = False  # rnn_pred: the predictor is an LSTM stack
+  lstm_hidden: int = 256
+  lstm_layers: int = LSTM_LAYERS
 
   @property
   def dtype(self):
@@ -79,6 +91,11 @@ class NetSpec:
   @property
   def policy_input_dim(self) -> int:
     return 2 * self.latent_dim if self.use_predictor else self.latent_dim
+
+  @property
+  def carry_dim(self) -> int:
+    """Width of the flat LSTM carry [c_1, h_1, ..., c_L, h_L]; 0 without an LSTM predictor."""
+    return 2 * self.lstm_layers * self.lstm_hidden if self.recurrent else 0
 
   @property
   def action_dim(self) -> int:
@@ -168,12 +185,32 @@ class Actor(nn.Module):
     return loc, log_std
 
 
+class LSTMPredictor(nn.Module):
+  """rnn_pred: `layers` LSTM cells over [z_t, a_t], then a Dense head to the estimate of z_{t+1}.
+
+  carry [B, 2 * layers * hidden] holds (c, h) of each layer, flat; returns (new carry, estimate [B, out]).
+  """
+  hidden: int
+  layers: int
+  out: int
+
+  @nn.compact
+  def __call__(self, carry, x):
+    parts = jnp.split(carry, 2 * self.layers, axis=-1)
+    new = []
+    for i in range(self.layers):
+      (c, h), x = nn.OptimizedLSTMCell(self.hidden, name=f"lstm_{i}")((parts[2 * i], parts[2 * i + 1]), x)
+      new += [c, h]
+    return jnp.concatenate(new, axis=-1), nn.Dense(self.out, name="head")(x)
+
+
 def _modules(spec: NetSpec):
   side = spec.obs_shape[0] // 2 ** len(spec.channels)
   return dict(
       encoder=Encoder(spec.channels, spec.latent_dim, spec.conv_impl, spec.dtype),
       decoder=Decoder(spec.channels, spec.obs_shape[-1], side, spec.conv_impl, spec.dtype),
-      predictor=MLP(spec.hidden, spec.latent_dim),
+      predictor=(LSTMPredictor(spec.lstm_hidden, spec.lstm_layers, spec.latent_dim) if spec.recurrent
+                 else MLP(spec.hidden, spec.latent_dim)),
       actor=Actor(spec.hidden, spec.action, spec.init_log_std),
       critic=MLP(spec.hidden, 1),
       q=MLP(spec.hidden, 1),
@@ -207,7 +244,14 @@ def make_spec(obs_shape: Sequence[int], action_spec: ActionSpec | gym.Space, con
       use_predictor=config["variant"] != "nodp",
       q_head=bool(net["q_head"]),
       init_log_std=float(net["init_log_std"]),
+      recurrent=config["variant"] == "rnn_pred",
+      lstm_hidden=int(net["lstm_hidden"]),
   )
+
+
+def carry_dim(config: Mapping[str, Any]) -> int:
+  """`NetSpec.carry_dim` of an experiment config, for code that runs before the networks exist (the actor)."""
+  return 2 * LSTM_LAYERS * int(config["net"]["lstm_hidden"]) if config["variant"] == "rnn_pred" else 0
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -219,10 +263,12 @@ def init_from_spec(key: jax.Array, spec: NetSpec) -> Params:
   z = jnp.zeros((1, spec.latent_dim), jnp.float32)
   x = jnp.zeros((1, spec.policy_input_dim), jnp.float32)
   a = jnp.zeros((1, spec.action_dim), jnp.float32)
+  pred_args = (initial_carry(spec, 1),) if spec.recurrent else ()
   return Params(
       encoder=m["encoder"].init(k_enc, obs)["params"],
       decoder=m["decoder"].init(k_dec, z)["params"],
-      predictor=m["predictor"].init(k_pred, jnp.concatenate([z, a], -1))["params"] if spec.use_predictor else None,
+      predictor=(m["predictor"].init(k_pred, *pred_args, jnp.concatenate([z, a], -1))["params"]
+                 if spec.use_predictor else None),
       actor=m["actor"].init(k_act, x)["params"],
       critic=m["critic"].init(k_crit, x)["params"],
       q=m["q"].init(k_q, jnp.concatenate([x, a], -1))["params"] if spec.q_head else None,
@@ -280,8 +326,48 @@ def predict(params: Params, z: jax.Array, action: jax.Array) -> jax.Array:
   spec = params.spec
   if not spec.use_predictor:
     raise ValueError("this agent has no predictor (variant 'nodp')")
+  if spec.recurrent:
+    raise ValueError("variant 'rnn_pred' has an LSTM predictor; use predict_step or predict_sequence")
   inp = jnp.concatenate([z, action_vector(action, spec)], axis=-1)
   return _modules(spec)["predictor"].apply({"params": params.predictor}, inp)
+
+
+def initial_carry(spec: NetSpec, batch: int) -> jax.Array:
+  """The LSTM carry at an episode start: zeros [B, carry_dim]."""
+  return jnp.zeros((batch, spec.carry_dim), jnp.float32)
+
+
+def predict_step(params: Params, carry: jax.Array, z: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """rnn_pred: one LSTM step on (z_t, a_t); carry [B, carry_dim] -> (new carry, estimate of z_{t+1} [B, D])."""
+  spec = params.spec
+  if not spec.recurrent:
+    raise ValueError("predict_step is for the LSTM predictor of variant 'rnn_pred'; use predict")
+  if carry.shape != (z.shape[0], spec.carry_dim):
+    raise ValueError(f"carry must have shape [B, {spec.carry_dim}] = {(z.shape[0], spec.carry_dim)}, got {carry.shape}")
+  inp = jnp.concatenate([z, action_vector(action, spec)], axis=-1)
+  return _modules(spec)["predictor"].apply({"params": params.predictor}, carry, inp)
+
+
+def predict_sequence(params: Params, z: jax.Array, actions: jax.Array, reset: jax.Array) -> jax.Array:
+  """rnn_pred along sequences: z [B, T, D]; actions [B, T] or [B, T, A]; reset bool [B, T].
+
+  The carry starts at zero and is zeroed again before step t wherever reset[:, t], so a
+  new episode inside a sequence never sees the previous one. Returns the estimates of
+  z_{t+1} [B, T, D], each from (z_<=t, a_<=t) since the last reset (one `lax.scan` over T).
+  """
+  spec = params.spec
+  if z.ndim != 3 or reset.shape != z.shape[:2]:
+    raise ValueError(f"z must be [B, T, D] and reset [B, T]; got {z.shape} and {reset.shape}")
+  time_major = lambda a: jnp.swapaxes(a, 0, 1)
+
+  def step(carry, xs):
+    z_t, a_t, reset_t = xs
+    carry = jnp.where(reset_t[:, None], jnp.zeros_like(carry), carry)
+    return predict_step(params, carry, z_t, a_t)
+
+  _, preds = jax.lax.scan(step, initial_carry(spec, z.shape[0]),
+                          (time_major(z), time_major(actions), time_major(reset.astype(bool))))
+  return time_major(preds)
 
 
 def policy_input(spec: NetSpec, mu: jax.Array, zhat: jax.Array) -> jax.Array:

@@ -17,6 +17,13 @@ transition of each episode (into the true final observation, which the actor
 does not store here) is not in the buffer: one pair per episode is lost, and
 no pair straddles two episodes.
 
+Sequences (variant rnn_pred, truncated BPTT). `sample_sequences` and
+`iterate_sequence_epoch` return windows of L+1 consecutive stored steps of one
+stream, in chronological order (a window never wraps past the write position
+into older data), with mask[j] = 1 where steps j and j+1 form a pair of the
+same episode. A window may cross episode ends; the mask marks where, and the
+LSTM loss resets its carry there (`lfa_jax.losses.sequence_prediction_loss`).
+
 Memory: 96x96x1 uint8 observations at the default capacity of 100,000 take
 96 * 96 * 100_000 bytes = 0.92 GB (CarRacing's 96x96x3: 2.76 GB), plus 4 bytes
 per transition and action dimension and 2 bytes of flags; see `nbytes`.
@@ -29,6 +36,7 @@ from typing import Iterator, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 Batch = Tuple[np.ndarray, np.ndarray, np.ndarray]
+SequenceBatch = Tuple[np.ndarray, np.ndarray, np.ndarray]  # obs [B, L+1, ...], actions [B, L, ...], mask f32 [B, L]
 
 
 def _check_dtype_kind(name: str, array: np.ndarray, expected: np.dtype) -> None:
@@ -223,6 +231,56 @@ class ReplayBuffer:
     stop = (order.size // batch) * batch if drop_last else order.size
     for start in range(0, stop, batch):
       yield self._gather(order[start:start + batch])
+
+  # -- sequences (rnn_pred) ----------------------------------------------------
+
+  def _check_length(self, length: int) -> None:
+    if length < 1:
+      raise ValueError(f"sequence length must be >= 1, got {length}")
+    if self._size < length + 1:
+      raise ValueError(f"sequences of {length} transitions need {length + 1} stored steps per stream; "
+                       f"the buffer holds {self._size}")
+
+  def _gather_sequences(self, stream: np.ndarray, start: np.ndarray, length: int) -> SequenceBatch:
+    """Windows of `length` + 1 steps from chronological position `start` (0 = oldest stored) of `stream`."""
+    slots = self.slots_per_stream
+    pos = (self._head - self._size + start[:, None] + np.arange(length + 1)) % slots  # [B, L+1]
+    rows = stream[:, None]
+    mask = self._valid[rows, pos[:, :-1]].astype(np.float32)
+    return self._obs[rows, pos], self._actions[rows, pos[:, :-1]], mask
+
+  def sample_sequences(self, rng: np.random.Generator, batch: int, length: int) -> SequenceBatch:
+    """Draws `batch` windows of `length` transitions uniformly (with replacement) over streams and starts.
+
+    Returns:
+      obs u8[B, L+1, *obs_shape], actions [B, L, *action_shape] (action j is taken at obs j),
+      mask f32[B, L]: 1 where obs j+1 is the successor of obs j in the same episode.
+    """
+    if not isinstance(rng, np.random.Generator):
+      raise TypeError(f"rng must be a numpy Generator, got {type(rng)}")
+    self._check_length(length)
+    stream = rng.integers(self.num_streams, size=int(batch))
+    start = rng.integers(self._size - length, size=int(batch))
+    return self._gather_sequences(stream, start, length)
+
+  def iterate_sequence_epoch(self, rng: np.random.Generator, batch: int, length: int) -> Iterator[SequenceBatch]:
+    """Yields shuffled batches of non-overlapping windows that cover the stored steps once.
+
+    Each stream is cut into consecutive windows of `length` transitions from a random
+    offset in [0, length), so every transition but those before the offset and after the
+    last full window is visited once. Batches have exactly `batch` windows (the rest is
+    dropped), so a jitted update does not recompile.
+    """
+    if not isinstance(rng, np.random.Generator):
+      raise TypeError(f"rng must be a numpy Generator, got {type(rng)}")
+    self._check_length(length)
+    offset = int(rng.integers(length))
+    starts = np.arange(offset, self._size - length, length)
+    stream, start = (a.ravel() for a in np.meshgrid(np.arange(self.num_streams), starts, indexing="ij"))
+    order = rng.permutation(stream.size)
+    for i in range(0, (order.size // batch) * batch, batch):
+      pick = order[i:i + batch]
+      yield self._gather_sequences(stream[pick], start[pick], length)
 
   # -- checkpointing -----------------------------------------------------------
 

@@ -11,7 +11,12 @@ Stage 2. Until `train.total_steps` (Stage 1's steps included): collect a rollout
   `train.rep_every` environment steps of the rollout, each on a replay batch and
   on `train.policy_batch` samples of that rollout for the policy term.
   Variant fixedrep skips the representation updates (the VAE and predictor stay
-  as pre-trained); nodp has no predictor.
+  as pre-trained); nodp has no predictor. Variant rnn_pred trains its LSTM
+  predictor on replay sequences of `train.bptt` transitions instead of pairs:
+  each update (and each pre-training batch) takes rep_batch // bptt sequences, so
+  it covers about rep_batch transitions like the pair updates, and the LSTM
+  carry starts from zero at each sequence's start (truncated BPTT without stored
+  states). The actor threads the carry across whole episodes.
 
 Every `eval.every` steps: `eval.episodes` deterministic episodes on environments
 seeded apart from training. Every `log.checkpoint_every` steps, at the end of each
@@ -92,8 +97,11 @@ def _check_schedule(config) -> None:
   if t.policy_batch > size:
     raise ValueError(f"train.policy_batch={t.policy_batch} exceeds the rollout size {size}")
   if config.variant == "rnn_pred":
-    raise NotImplementedError("variant 'rnn_pred' (LSTM predictor) is not implemented yet; "
-                              "use joint, nodp or fixedrep")
+    if t.bptt < 1:
+      raise ValueError(f"train.bptt must be >= 1, got {t.bptt}")
+    if t.pretrain_steps // t.num_envs < t.bptt + 1:
+      raise ValueError(f"rnn_pred needs train.pretrain_steps / train.num_envs >= train.bptt + 1 = {t.bptt + 1} "
+                       f"steps per env for its first sequences; got {t.pretrain_steps // t.num_envs}")
 
 
 class _StopFlag:
@@ -129,6 +137,11 @@ def _rep_batch(pairs) -> losses.RepBatch:
   return losses.RepBatch(obs, actions, next_obs, np.ones(obs.shape[0], np.float32))
 
 
+def num_sequences(config) -> int:
+  """rnn_pred: sequences per representation batch, rep_batch // bptt (at least one)."""
+  return max(1, int(config.train.rep_batch) // int(config.train.bptt))
+
+
 class Trainer:
   """Owns the envs, replay, learner, logs and checkpoints of one workdir."""
 
@@ -145,7 +158,7 @@ class Trainer:
     self.learner = learner_lib.Learner(config)
     self.actor = actor_lib.Actor(
         env_fns, self.learner.act, t.rollout_len, num_workers=t.env_workers, seed=int(config.seed),
-        mode=t.actor_mode, latent_dim=config.net.latent_dim)
+        mode=t.actor_mode, latent_dim=config.net.latent_dim, carry_dim=nets.carry_dim(config))
     self.state = build(config, self.actor.vec.single_action_space)
     self.spec = self.state.params.spec
     self.replay = ReplayBuffer(t.replay_capacity)
@@ -212,6 +225,25 @@ class Trainer:
                                           "train/episodes": len(episodes)})
     return episodes
 
+  # -- replay batches ---------------------------------------------------------------
+
+  def _replay_batch(self) -> losses.RepBatch | losses.SeqRepBatch:
+    """One representation batch: pairs, or sequences of train.bptt transitions for rnn_pred."""
+    t = self.config.train
+    if self.spec.recurrent:
+      return losses.SeqRepBatch(*self.replay.sample_sequences(self.rng, num_sequences(self.config), t.bptt))
+    return _rep_batch(self.replay.sample(self.rng, t.rep_batch))
+
+  def _epoch_batches(self):
+    """The pre-training batches of one epoch over the replay (pairs, or sequences for rnn_pred)."""
+    t = self.config.train
+    if self.spec.recurrent:
+      for seqs in self.replay.iterate_sequence_epoch(self.rng, num_sequences(self.config), t.bptt):
+        yield losses.SeqRepBatch(*seqs)
+    else:
+      for pairs in self.replay.iterate_epoch(self.rng, t.rep_batch):
+        yield _rep_batch(pairs)
+
   # -- stage 1 ----------------------------------------------------------------------
 
   def _stage1(self, stop: _StopFlag, bar) -> None:
@@ -234,8 +266,8 @@ class Trainer:
     while self.host["pretrain_epoch"] < t.pretrain_epochs and not stop.set:
       tick = time.perf_counter()
       ms = []
-      for pairs in self.replay.iterate_epoch(self.rng, t.rep_batch):
-        self.state, m = self.learner.pretrain_step(self.state, _rep_batch(pairs))
+      for batch in self._epoch_batches():
+        self.state, m = self.learner.pretrain_step(self.state, batch)
         ms.append(m)
         if stop.set:
           break
@@ -276,8 +308,7 @@ class Trainer:
       for _ in range(n_rep):
         idx = self.rng.choice(size, cfg.train.policy_batch, replace=False)
         pb = losses.PolicyObsBatch(obs[idx], zhat[idx], actions[idx], logp[idx], adv[idx], ret[idx])
-        self.state, rep_metrics = self.learner.representation_update(
-            self.state, _rep_batch(self.replay.sample(self.rng, cfg.train.rep_batch)), pb)
+        self.state, rep_metrics = self.learner.representation_update(self.state, self._replay_batch(), pb)
       jax.block_until_ready(rep_metrics)
     rep_s = time.perf_counter() - tick
     out = {k: float(v) for k, v in {**ppo_metrics, **rep_metrics}.items()}
