@@ -27,17 +27,39 @@ import orbax.checkpoint as ocp
 from flax import serialization
 from orbax.checkpoint._src.checkpoint_managers import preservation_policy as pp
 
+from lfa_jax import config as config_lib
+
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
 BEST_METRIC = "eval_return"
 # Config fields that may change between a run and its resumption.
 RESUMABLE_CHANGES = ("train.total_steps", "log.checkpoint_every", "log.keep", "log.tensorboard", "eval.every",
                      "train.actor_mode", "train.env_workers",
-                     "net.conv_impl", "net.compute_dtype")  # the last two: same function, other kernels
+                     "net.conv_impl", "net.compute_dtype",  # these two: same function, other kernels
+                     "train.seed_exec")  # multi-seed execution: same numerics
 
 
 class CheckpointError(RuntimeError):
   """A checkpoint or workdir cannot be used; the message says why and what to do."""
+
+
+# Workdirs written before `algo` existed hold LFA runs.
+DEFAULT_ALGO = "lfa"
+
+
+def saved_algo(saved: Mapping[str, Any]) -> str:
+  """The algorithm a saved config (or a checkpoint's host dict) belongs to."""
+  return str(saved.get("algo", DEFAULT_ALGO))
+
+
+def check_algo(saved: Mapping[str, Any], expected: str, where: Any = "") -> None:
+  """Raises CheckpointError when `saved` (config or host dict) is another algorithm's."""
+  got = saved_algo(saved)
+  if got != expected:
+    raise CheckpointError(
+        f"{where} holds a checkpoint of algo {got!r}, but it is being loaded as {expected!r}. "
+        f"Load it with a config whose algo is {got!r} (bin/evaluate.py reads the algo from its config.json), "
+        f"or use another workdir.")
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict:
@@ -60,8 +82,12 @@ def write_config(workdir: str | os.PathLike, config) -> None:
   new = json.loads(json.dumps(config_to_dict(config), default=list))
   if path.exists():
     old = load_config_dict(workdir)
+    check_algo(old, new.get("algo", DEFAULT_ALGO), workdir)
     a, b = _flatten(old), _flatten(new)
-    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES)
+    # A key added to the default config after the workdir was written is no difference at its default value.
+    defaults = _flatten(json.loads(json.dumps(config_lib.default_config().to_dict(), default=list)))
+    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES
+                  and not (k not in a and k in defaults and b.get(k) == defaults[k]))
     if diff:
       details = "; ".join(f"{k}: {a.get(k)!r} in the workdir, {b.get(k)!r} now" for k in diff)
       raise CheckpointError(

@@ -14,6 +14,8 @@ import ml_collections
 from lfa_jax import layers
 
 VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
+SEED_EXECS = ("auto", "vmap", "map", "loop")
+ALGOS = ("lfa", "ppo_stack", "sac_stack")
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -25,6 +27,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.seed = 0
   # Ablation variant: joint (full LFA), nodp, rnn_pred or fixedrep.
   c.variant = "joint"
+  # Algorithm: 'lfa' (this agent), or the frame-stack baselines 'ppo_stack' / 'sac_stack' (lfa_jax/baselines).
+  c.algo = "lfa"
 
   c.env = ml_collections.ConfigDict()
   # Simulator frames per agent step; 0 means the environment's default (4 ViZDoom, 1 CarRacing).
@@ -35,6 +39,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.env.image_size = 96
   # ViZDoom episode time limit in tics (0: none, the shipped cfgs end only on death); a cut is a truncation.
   c.env.episode_timeout = 0
+  # Frames stacked as input channels (frame-stack baselines only; 4 in their configs). LFA takes 1: no stack.
+  c.env.frame_stack = 1
 
   c.net = ml_collections.ConfigDict()
   # Latent size D.
@@ -125,8 +131,24 @@ def default_config() -> ml_collections.ConfigDict:
   c.train.actor_mode = "sync"
   # Environment worker processes; 0 steps every env in the learner's process.
   c.train.env_workers = 1
+  # Seed axis of multi-seed updates (lfa_jax.multiseed): 'vmap', 'map' (lax.map), 'loop' (a jit per seed), 'auto'.
+  c.train.seed_exec = "auto"
   # Truncated BPTT length of the rnn_pred variant.
   c.train.bptt = 20
+
+  c.sac = ml_collections.ConfigDict()
+  # SAC minibatch size (replay: train.replay_capacity transitions; optimiser: optim.*; discount: loss.gamma).
+  c.sac.batch = 256
+  # Uniform random environment steps before the first SAC update (they fill the replay).
+  c.sac.learning_starts = 10_000
+  # Environment steps (transitions, summed over envs) per SAC gradient update.
+  c.sac.update_every = 1
+  # Polyak rate of the target encoder and target critics: target <- tau * online + (1 - tau) * target.
+  c.sac.tau = 0.005
+  # Initial entropy temperature alpha (tuned automatically towards the target entropy).
+  c.sac.init_alpha = 0.1
+  # Discrete SAC target entropy as a fraction of the maximum log(n) (Christodoulou 2019: 0.98); continuous uses -A.
+  c.sac.target_entropy_scale = 0.98
 
   c.eval = ml_collections.ConfigDict()
   # Environment steps between evaluations.
@@ -175,6 +197,22 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
     raise ValueError(f"net.conv_impl must be one of {layers.IMPLS}, got {net['conv_impl']!r}")
   if net.get("compute_dtype", "float32") not in ("float32", "bfloat16"):
     raise ValueError(f"net.compute_dtype must be 'float32' or 'bfloat16', got {net['compute_dtype']!r}")
+  algo = config.get("algo", "lfa")
+  if algo not in ALGOS:
+    raise ValueError(f"unknown algo {algo!r}; expected one of {ALGOS}")
+  frame_stack = config.get("env", {}).get("frame_stack", 1)
+  if not isinstance(frame_stack, int) or frame_stack < 1:
+    raise ValueError(f"env.frame_stack must be an integer >= 1 (frames stacked as channels), got {frame_stack!r}")
+  if algo == "lfa" and frame_stack != 1:
+    raise ValueError(f"algo 'lfa' takes no frame stack (SPEC); env.frame_stack must be 1, got {frame_stack}")
+  sac = config.get("sac", {})
+  if not 0.0 < sac.get("tau", 0.005) <= 1.0:
+    raise ValueError(f"sac.tau must be in (0, 1], got {sac['tau']!r}")
+  if sac.get("update_every", 1) < 1 or sac.get("batch", 256) < 1:
+    raise ValueError("sac.update_every and sac.batch must be >= 1")
+  seed_exec = config.get("train", {}).get("seed_exec", "auto")
+  if seed_exec not in SEED_EXECS:
+    raise ValueError(f"train.seed_exec must be one of {SEED_EXECS}, got {seed_exec!r}")
   loss = config.get("loss", {})
   if loss.get("recon", "bce") not in ("bce", "mse"):
     raise ValueError(f"loss.recon must be 'bce' or 'mse', got {loss['recon']!r}")

@@ -1,0 +1,259 @@
+"""What the frame-stack baselines share: the stack encoder, the env loop, checkpoints, logs and evaluation.
+
+The CNN is LFA's `networks.Encoder` (the same ConvDown stack, conv_impl and
+compute_dtype) with the k-frame stack as input channels. Its Dense head has the
+same width as LFA's (2 D: LFA's mu and log-variance), and the baselines use that
+whole 2D-vector as the feature, so their actor and critic MLPs see an input as
+wide as LFA's x_t = [mu_t, zhat_t].
+
+`StackTrainer` is the loop both algorithms run: vector envs seeded as LFA's
+(`trainer.train_env_seed`), a `FrameStacker`, evaluation on LFA's evaluation
+seeds every `eval.every` steps, orbax checkpoints every `log.checkpoint_every`
+steps and on SIGINT / SIGTERM, `metrics.jsonl`. A subclass implements
+`build_state`, `iteration` and `act_deterministic`.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import config as config_lib
+from lfa_jax import envs as envs_lib
+from lfa_jax import metrics as metrics_lib
+from lfa_jax import networks as nets
+from lfa_jax import trainer as lfa_trainer
+from lfa_jax.baselines import framestack
+from lfa_jax.vector import VectorEnv
+
+log = logging.getLogger(__name__)
+
+
+def stack_obs_shape(config) -> tuple:
+  """[H, W, k * C] of this config's stacked observations."""
+  info = envs_lib.env_info(config.env_name, **lfa_trainer.env_options(config))
+  return framestack.stacked_shape(info.obs_shape, int(config.env.frame_stack))
+
+
+def encoder_module(config, obs_shape) -> nets.Encoder:
+  net = config.net
+  channels = tuple(int(c) for c in net.channels)
+  stride = 2 ** len(channels)
+  if len(obs_shape) != 3 or obs_shape[0] != obs_shape[1] or obs_shape[0] % stride:
+    raise ValueError(f"stacked observations must be [H, H, C] with H divisible by {stride}, got {obs_shape}")
+  return nets.Encoder(channels, int(net.latent_dim), net.conv_impl, jnp.dtype(net.compute_dtype))
+
+
+def features(encoder: nets.Encoder, enc_params, obs: jax.Array) -> jax.Array:
+  """u8 [B, H, W, k*C] (or float in [0, 1]) -> the encoder's 2D-wide head output [B, 2D]."""
+  x = obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs.astype(jnp.float32)
+  mu, logvar = encoder.apply({"params": enc_params}, x)
+  return jnp.concatenate([mu, logvar], axis=-1)
+
+
+def tree_size(tree) -> int:
+  return int(sum(np.size(x) for x in jax.tree_util.tree_leaves(tree))) if tree is not None else 0
+
+
+class StackTrainer:
+  """The env loop of a frame-stack baseline in one workdir (see the module docstring)."""
+
+  algo: str = ""
+
+  def __init__(self, config, workdir: str, progress: bool = True):
+    config_lib.validate(config)
+    if config.algo != self.algo:
+      raise ValueError(f"{type(self).__name__} trains algo {self.algo!r}, the config says {config.algo!r}")
+    self.config = config
+    self.workdir = Path(workdir)
+    self.progress = progress
+    ckpt_lib.write_config(self.workdir, config)
+    t = config.train
+    self.k = int(config.env.frame_stack)
+    env_fn = lfa_trainer.make_env_fn(config)
+    self.eval_env_fn = env_fn
+    env_fns = [functools.partial(env_fn, lfa_trainer.train_env_seed(config, i)) for i in range(t.num_envs)]
+    self.vec = VectorEnv(env_fns, t.env_workers, restart_seed=int(config.seed))
+    self.action_space = self.vec.single_action_space
+    self.action_spec = nets.ActionSpec.from_space(self.action_space)
+    self.obs_shape = framestack.stacked_shape(self.vec.obs_shape, self.k)
+    self.stacker = framestack.FrameStacker(t.num_envs, self.vec.obs_shape, self.k)
+    self.rng = np.random.default_rng(int(config.seed) + 7919)
+    self.state = self.build_state()
+    self.host = {"algo": self.algo, "env_steps": 0, "iterations": 0, "episodes": 0, "wall_s": 0.0,
+                 "best_eval": None, "last_eval": None, "last_eval_step": 0, "rng": None, "saves": 0}
+    self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=config.log.keep)
+    resume = self.checkpointer.latest_step()
+    if resume is not None:
+      state, host, replay = self.checkpointer.restore(self.state, resume)
+      ckpt_lib.check_algo(host, self.algo, self.checkpointer.directory / str(resume))
+      self.state = state
+      self.host.update(host)
+      self.rng.bit_generator.state = host["rng"]
+      if replay is not None:
+        self.load_replay(replay)
+      log.info("resumed %s at env step %d", workdir, self.env_steps)
+    self.metrics = metrics_lib.MetricsWriter(self.workdir, config.log.tensorboard,
+                                             resume_step=None if resume is None else self.env_steps)
+    self._last_ckpt_step = self.env_steps
+    self._start = time.perf_counter()
+    self._wall0 = float(self.host["wall_s"])
+    self.ep_return = np.zeros(t.num_envs)
+    self.ep_length = np.zeros(t.num_envs, np.int64)
+    self.episodes_done = []
+    self.obs = self.vec.reset()
+    self.stacks = self.stacker.reset(self.obs)
+    self.on_reset(self.obs)
+
+  # -- what a subclass provides -------------------------------------------------
+
+  def build_state(self):
+    raise NotImplementedError
+
+  def iteration(self) -> tuple[int, dict]:
+    """Collects and learns from some env steps; returns (steps taken, metrics)."""
+    raise NotImplementedError
+
+  def act_deterministic(self, params, stacks):
+    raise NotImplementedError
+
+  def on_reset(self, obs: np.ndarray) -> None:
+    """Called with the envs' first frames (at start and on resume)."""
+
+  def replay_state(self) -> Optional[Mapping[str, np.ndarray]]:
+    return None
+
+  def load_replay(self, state: Mapping[str, np.ndarray]) -> None:
+    pass
+
+  # -- stepping -----------------------------------------------------------------
+
+  def env_step(self, actions: np.ndarray):
+    """Steps the envs (continuous actions clipped to the bounds); updates stacks and episode stats.
+
+    Returns (StepResult, stacks before the step, final stacks where an episode ended).
+    """
+    env_actions = actions
+    if not self.action_spec.discrete:
+      env_actions = np.clip(actions, self.action_spec.low, self.action_spec.high)
+    before = self.stacks
+    res = self.vec.step(env_actions)
+    done = res.terminated | res.truncated
+    final = self.stacker.final(res.final_obs)
+    self.ep_return += res.reward
+    self.ep_length += 1
+    finished = []
+    for i in np.flatnonzero(done | res.crashed):
+      if done[i]:
+        finished.append((float(self.ep_return[i]), int(self.ep_length[i])))
+      self.ep_return[i], self.ep_length[i] = 0.0, 0
+    self.episodes_done.extend(finished)
+    self.stacks = self.stacker.step(res.obs, done | res.crashed)
+    self.obs = res.obs
+    return res, before, final
+
+  # -- bookkeeping --------------------------------------------------------------
+
+  @property
+  def env_steps(self) -> int:
+    return int(self.host["env_steps"])
+
+  def wall_s(self) -> float:
+    return self._wall0 + time.perf_counter() - self._start
+
+  def save(self, eval_return: Optional[float] = None) -> None:
+    self.host["wall_s"] = self.wall_s()
+    self.host["rng"] = self.rng.bit_generator.state
+    self.host["saves"] += 1
+    replay = self.replay_state() if self.config.log.save_replay else None
+    self.checkpointer.save(self.host["saves"], self.state, self.host, replay, eval_return)
+    self._last_ckpt_step = self.env_steps
+
+  def evaluate(self) -> float:
+    spec = self.action_spec
+    returns = framestack.evaluate_stacked(
+        self.act_deterministic, self.state_params(), self.eval_env_fn, lfa_trainer.eval_env_seeds(self.config),
+        self.k, None if spec.discrete else np.asarray(spec.low), None if spec.discrete else np.asarray(spec.high))
+    mean = float(np.mean(returns))
+    self.host["last_eval"], self.host["last_eval_step"] = mean, self.env_steps
+    if self.host["best_eval"] is None or mean > self.host["best_eval"]:
+      self.host["best_eval"] = mean
+    self.metrics.write(self.env_steps, {"eval/return_mean": mean, "eval/return_std": float(np.std(returns)),
+                                        "eval/return_min": float(np.min(returns)),
+                                        "eval/return_max": float(np.max(returns)), "wall_s": self.wall_s()})
+    return mean
+
+  def state_params(self):
+    return self.state.params
+
+  def run(self) -> dict:
+    from tqdm import tqdm
+    cfg = self.config
+    total = int(cfg.train.total_steps)
+    self.episodes_done = []
+    with lfa_trainer._StopFlag() as stop, tqdm(total=total, initial=self.env_steps, unit="step",  # pylint: disable=protected-access
+                                               disable=not self.progress, dynamic_ncols=True) as bar:
+      try:
+        while self.env_steps < total and not stop.set:
+          tick = time.perf_counter()
+          self.episodes_done = []
+          steps, m = self.iteration()
+          self.host["env_steps"] += steps
+          self.host["iterations"] += 1
+          if self.episodes_done:
+            rets = [e[0] for e in self.episodes_done]
+            self.host["episodes"] += len(rets)
+            m.update({"train/episode_return": float(np.mean(rets)),
+                      "train/episode_length": float(np.mean([e[1] for e in self.episodes_done])),
+                      "train/episodes": len(rets)})
+          m.update({"steps_per_s": steps / (time.perf_counter() - tick), "wall_s": self.wall_s()})
+          self.metrics.write(self.env_steps, m)
+          bar.update(steps)
+          due = self.env_steps // cfg.eval.every > self.host["last_eval_step"] // cfg.eval.every
+          eval_return = self.evaluate() if due or self.env_steps >= total else None
+          if eval_return is not None or self.env_steps - self._last_ckpt_step >= cfg.log.checkpoint_every:
+            self.save(eval_return)
+          if self.host["last_eval"] is not None:
+            bar.set_postfix_str(f"eval {self.host['last_eval']:.1f}")
+        if stop.set:
+          self.save()
+      finally:
+        self.vec.close()
+        self.metrics.close()
+        self.checkpointer.close()
+    return {"algo": self.algo, "env_steps": self.env_steps, "last_eval": self.host["last_eval"],
+            "best_eval": self.host["best_eval"], "wall_s": self.wall_s(), "stopped": stop.set}
+
+
+def restore_params(workdir, algo: str, build_target, step: Optional[int] = None):
+  """(config, params, source) of a baseline workdir's checkpoint, checking its algo first.
+
+  `build_target(config) -> state` builds a fresh state of the right structure.
+  """
+  config = ckpt_lib.load_config(workdir)
+  ckpt_lib.check_algo(config, algo, workdir)
+  checkpointer = ckpt_lib.Checkpointer(workdir, create=False)
+  try:
+    if step is None:
+      step = checkpointer.best_step() or checkpointer.latest_step()
+    state, host, _ = checkpointer.restore(build_target(config), step, with_replay=False)
+    ckpt_lib.check_algo(host, algo, checkpointer.directory / str(step))
+  finally:
+    checkpointer.close()
+  return config, state.params, f"{checkpointer.directory / str(step)} (env step {host['env_steps']})"
+
+
+def action_space_of(config):
+  env = lfa_trainer.make_env_fn(config)(0)
+  try:
+    return env.action_space
+  finally:
+    env.close()

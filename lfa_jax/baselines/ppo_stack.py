@@ -1,0 +1,263 @@
+"""`ppo_stack`: PPO on k stacked frames with LFA's CNN trained end to end by the PPO loss; no VAE.
+
+Networks: `common.features` (LFA's Encoder on the stack, its 2D-wide head as the
+feature) shared by LFA's actor and critic MLPs, in a `networks.Params` whose
+decoder, predictor and Q head are None, so `networks.policy / value / sample /
+log_prob` and `losses.ppo_loss` apply unchanged. The encoder is trained by the
+whole PPO loss (surrogate + value + entropy) on every minibatch.
+
+Hyperparameters are SPEC's PPO ones (config.loss / config.optim / config.train):
+clip 0.2, value 0.5, entropy 0.01, GAE 0.99 / 0.95, 10 epochs, minibatch 64, one
+AdamW(3e-4, 0.9, 0.999, wd 1e-5) with global-norm clipping 1.0 over all params,
+rewards scaled by loss.reward_scale inside the learner. Continuous actions get
+the same exploration noise as LFA (train.noise_start -> noise_end, linear),
+added to the policy's sample; logp is that of the executed (unclipped) action.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from lfa_jax import learner as learner_lib
+from lfa_jax import losses
+from lfa_jax import networks as nets
+from lfa_jax.baselines import common
+
+ALGO = "ppo_stack"
+
+
+@struct.dataclass
+class PPOState:
+  params: nets.Params
+  opt_state: Any
+  key: jax.Array
+  updates: jax.Array         # ppo_update calls applied
+  nonfinite_steps: jax.Array  # minibatch steps skipped for a non-finite loss or gradient
+
+
+class StackRollout(NamedTuple):
+  """Time-major [T, N]: obs u8[T, N, H, W, kC]; actions [T, N] | [T, N, A]; the rest f32 [T, N]; last_value [N].
+
+  rewards include the bootstrap gamma * V(final stack) at truncations (already scaled);
+  discounts are gamma * (1 - done).
+  """
+  obs: jax.Array
+  actions: jax.Array
+  logp: jax.Array
+  values: jax.Array
+  rewards: jax.Array
+  discounts: jax.Array
+  last_value: jax.Array
+
+
+class ActOut(NamedTuple):
+  action: jax.Array
+  logp: jax.Array
+  value: jax.Array
+
+
+def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> nets.NetSpec:
+  net = config.net
+  common.encoder_module(config, obs_shape)  # checks the shape
+  return nets.NetSpec(
+      obs_shape=tuple(int(s) for s in obs_shape), action=action_spec, latent_dim=int(net.latent_dim),
+      channels=tuple(int(c) for c in net.channels), hidden=int(net.hidden), conv_impl=net.conv_impl,
+      compute_dtype=net.compute_dtype, use_predictor=True,  # policy_input_dim = 2 D, the feature width
+      q_head=False, init_log_std=float(net.init_log_std))
+
+
+def _encoder(spec: nets.NetSpec) -> nets.Encoder:
+  return nets.Encoder(spec.channels, spec.latent_dim, spec.conv_impl, spec.dtype)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def init_params(key: jax.Array, spec: nets.NetSpec) -> nets.Params:
+  k_enc, k_act, k_crit = jax.random.split(key, 3)
+  modules = nets._modules(spec)  # pylint: disable=protected-access
+  x = jnp.zeros((1, spec.policy_input_dim), jnp.float32)
+  return nets.Params(
+      encoder=_encoder(spec).init(k_enc, jnp.zeros((1, *spec.obs_shape), jnp.float32))["params"],
+      decoder=None, predictor=None,
+      actor=modules["actor"].init(k_act, x)["params"],
+      critic=modules["critic"].init(k_crit, x)["params"],
+      q=None, spec=spec)
+
+
+def features(params: nets.Params, obs: jax.Array) -> jax.Array:
+  """u8 [B, H, W, kC] -> [B, 2D]."""
+  if tuple(obs.shape[1:]) != params.spec.obs_shape:
+    raise ValueError(f"stacks must have shape [B, {', '.join(map(str, params.spec.obs_shape))}], got {obs.shape}")
+  return common.features(_encoder(params.spec), params.encoder, obs)
+
+
+def init_state(key: jax.Array, params: nets.Params, config) -> PPOState:
+  zero = lambda: jnp.zeros((), jnp.int32)
+  opt = learner_lib.make_optimizer(config["optim"])
+  return PPOState(params=params, opt_state=opt.init(params), key=key, updates=zero(), nonfinite_steps=zero())
+
+
+def build(config, obs_shape, action_space) -> PPOState:
+  key = jax.random.PRNGKey(int(config.seed))
+  k_init, k_learner = jax.random.split(key)
+  spec = make_spec(obs_shape, nets.ActionSpec.from_space(action_space), config)
+  return init_state(k_learner, init_params(k_init, spec), config)
+
+
+class StackPPOBatch(NamedTuple):
+  obs: jax.Array
+  actions: jax.Array
+  logp: jax.Array
+  advantages: jax.Array
+  returns: jax.Array
+
+
+def stack_ppo_loss(params: nets.Params, batch: StackPPOBatch, loss_cfg: Mapping[str, Any]):
+  """losses.ppo_loss with the policy input computed from the stacks by the (trained) encoder."""
+  x = features(params, batch.obs)
+  return losses.ppo_loss_from_config(
+      params, losses.PPOBatch(x, batch.actions, batch.logp, batch.advantages, batch.returns), loss_cfg)
+
+
+def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
+  loss_cfg, train_cfg = config["loss"], config["train"]
+  opt = learner_lib.make_optimizer(config["optim"])
+  values = jnp.concatenate([rollout.values, rollout.last_value[None]], axis=0)
+  advantages = losses.gae(rollout.rewards, rollout.discounts, values, loss_cfg["lam"])
+  returns = advantages + rollout.values
+  t, n = rollout.rewards.shape
+  size, minibatch = t * n, train_cfg["minibatch"]
+  if size % minibatch:
+    raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
+  flat = jax.tree_util.tree_map(lambda a: a.reshape(size, *a.shape[2:]),
+                                StackPPOBatch(rollout.obs, rollout.actions, rollout.logp, advantages, returns))
+
+  def minibatch_step(carry, idx):
+    params, opt_state, bad = carry
+    mb = jax.tree_util.tree_map(lambda a: a[idx], flat)  # gather, so the stacks are never permuted whole
+    (loss, metrics), grads = jax.value_and_grad(stack_ppo_loss, has_aux=True)(params, mb, loss_cfg)
+    updates, new_opt_state = opt.update(grads, opt_state, params)
+    new_params = optax.apply_updates(params, updates)
+    ok = jnp.isfinite(loss) & learner_lib._all_finite(grads)  # pylint: disable=protected-access
+    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+    metrics = dict(metrics, **{"ppo/grad_norm": optax.tree.norm(grads)})
+    return (keep(new_params, params), keep(new_opt_state, opt_state), bad + 1 - ok.astype(jnp.int32)), metrics
+
+  def epoch(carry, key):
+    perm = jax.random.permutation(key, size).reshape(size // minibatch, minibatch)
+    return jax.lax.scan(minibatch_step, carry, perm)
+
+  key, k_perm = jax.random.split(state.key)
+  (params, opt_state, bad), metrics = jax.lax.scan(
+      epoch, (state.params, state.opt_state, jnp.zeros((), jnp.int32)),
+      jax.random.split(k_perm, train_cfg["ppo_epochs"]))
+  metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+  metrics.update({"nonfinite": bad, "ppo/advantage_mean": jnp.mean(advantages)})
+  state = state.replace(params=params, opt_state=opt_state, key=key, updates=state.updates + 1,
+                        nonfinite_steps=state.nonfinite_steps + bad)
+  return state, metrics
+
+
+def make_update(config):
+  """Jitted `update(state, rollout) -> (state, metrics)`, the state donated."""
+  cfg = learner_lib._freeze(config)  # pylint: disable=protected-access
+  return jax.jit(lambda s, r: _update(s, r, cfg), donate_argnums=0)
+
+
+def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> ActOut:
+  x = features(params, obs)
+  dist = nets.policy(params, x)
+  if deterministic:
+    action = nets.mode(dist)
+  else:
+    k_sample, k_noise = jax.random.split(key)
+    action = nets.sample(dist, k_sample)
+    if not dist.discrete:
+      action = action + noise_scale * jax.random.normal(k_noise, action.shape)
+  return ActOut(action, nets.log_prob(dist, action), nets.value(params, x))
+
+
+act = jax.jit(functools.partial(_act, deterministic=False))
+_act_det = jax.jit(functools.partial(_act, deterministic=True))
+
+
+def act_deterministic(params: nets.Params, obs) -> jax.Array:
+  return _act_det(params, obs, jnp.float32(0.0), jax.random.PRNGKey(0)).action  # the key is unused
+
+
+def param_counts(params: nets.Params) -> dict:
+  return nets.param_counts(params)
+
+
+class Trainer(common.StackTrainer):
+  """Rollouts of num_envs x rollout_len steps with the current policy, then one `update`."""
+
+  algo = ALGO
+
+  def build_state(self):
+    self.update = make_update(self.config)
+    return build(self.config, self.obs_shape, self.action_space)
+
+  def act_deterministic(self, params, stacks):
+    return act_deterministic(params, stacks)
+
+  def _noise(self) -> jax.Array:
+    t = self.config.train
+    return learner_lib.noise_scale(self.env_steps, t.total_steps, t.noise_start, t.noise_end)
+
+  def collect(self) -> StackRollout:
+    cfg = self.config
+    t_len, n = int(cfg.train.rollout_len), int(cfg.train.num_envs)
+    gamma, scale = float(cfg.loss.gamma), float(cfg.loss.reward_scale)
+    params, noise = self.state.params, self._noise()
+    key = jax.random.fold_in(jax.random.PRNGKey(int(cfg.seed) + 104729), int(self.host["iterations"]))
+    obs = np.zeros((t_len, n, *self.obs_shape), np.uint8)
+    spec = self.action_spec
+    actions = np.zeros((t_len, n) if spec.discrete else (t_len, n, spec.size), np.int32 if spec.discrete else np.float32)
+    logp, values, rewards, discounts = (np.zeros((t_len, n), np.float32) for _ in range(4))
+    for t in range(t_len):
+      key, k_act = jax.random.split(key)
+      out = act(params, self.stacks, noise, k_act)
+      a = np.asarray(out.action)
+      obs[t], actions[t], logp[t], values[t] = self.stacks, a, np.asarray(out.logp), np.asarray(out.value)
+      res, _, final = self.env_step(a)
+      cut = res.truncated & ~res.terminated
+      r = res.reward * scale
+      if cut.any():  # bootstrap a truncation from the value of its true final stack
+        r = r + gamma * np.asarray(act(params, final, noise, k_act).value) * cut
+      # A crash is a cut at the last good stack: bootstrap from its own value.
+      r = np.where(res.crashed, gamma * values[t], r)
+      rewards[t] = r
+      discounts[t] = gamma * (1.0 - (res.terminated | res.truncated | res.crashed))
+    key, k_last = jax.random.split(key)
+    last_value = np.asarray(act(params, self.stacks, noise, k_last).value)
+    return StackRollout(obs, actions, logp, values, rewards, discounts, last_value)
+
+  def iteration(self):
+    tick = time.perf_counter()
+    rollout = self.collect()
+    collect_s = time.perf_counter() - tick
+    tick = time.perf_counter()
+    self.state, metrics = self.update(self.state, rollout)
+    metrics = {k: float(v) for k, v in metrics.items()}
+    metrics.update({"time/collect_s": collect_s, "time/ppo_s": time.perf_counter() - tick,
+                    "noise_scale": float(self._noise())})
+    return int(np.prod(rollout.rewards.shape)), metrics
+
+
+def train(config, workdir: str, progress: bool = True) -> dict:
+  return Trainer(config, workdir, progress).run()
+
+
+def load(workdir, step=None):
+  """(config, params, source) of a ppo_stack workdir; CheckpointError if it is another algo's."""
+  def target(config):
+    return build(config, common.stack_obs_shape(config), common.action_space_of(config))
+  return common.restore_params(workdir, ALGO, target, step)
