@@ -27,9 +27,40 @@ _MAX_STEPS = flags.DEFINE_integer("max_steps", 100_000, "Step cap per episode.")
 flags.mark_flag_as_required("workdir")
 
 
+def _evaluate_baseline(algo: str) -> int:
+  """Frame-stack baselines (config algo ppo_stack / sac_stack): no reconstruction video, same seeds and summary."""
+  from lfa_jax import baselines
+  if _VIDEO.value:
+    print(f"error: --video shows VAE reconstructions; algo {algo!r} has no VAE", file=sys.stderr)
+    return 2
+  seeds = [int(s) for s in _SEEDS.value] if _SEEDS.value else None
+  try:
+    summary = baselines.evaluate(_WORKDIR.value, seeds, _EPISODES.value, _STEP.value, _MAX_STEPS.value)
+  except (export.CheckpointError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(f"{summary['env']} ({algo}): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
+        f"{summary['episodes']} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {summary['source']})")
+  if _OUT.value:
+    with open(_OUT.value, "w") as f:
+      json.dump(summary, f, indent=2)
+  return 0
+
+
+def _saved_algo() -> str:
+  from lfa_jax import checkpoint as ckpt_lib
+  try:
+    return ckpt_lib.saved_algo(ckpt_lib.load_config_dict(_WORKDIR.value))
+  except export.CheckpointError:
+    return ckpt_lib.DEFAULT_ALGO  # load_agent below reports what is wrong with the workdir
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  algo = _saved_algo()
+  if algo != "lfa":
+    return _evaluate_baseline(algo)
   try:
     agent = export.load_agent(_WORKDIR.value, step=_STEP.value)
   except (export.CheckpointError, FileNotFoundError) as e:

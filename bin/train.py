@@ -3,6 +3,7 @@
 
   python bin/train.py --config configs/takecover_cpu.py --workdir runs/takecover
   python bin/train.py --config configs/smoke.py --workdir runs/smoke --config.seed=42
+  python bin/train.py --config configs/takecover_ppo_stack.py --workdir runs/takecover_ppo_stack
 
 Running again with the same workdir resumes from its latest checkpoint.
 """
@@ -22,7 +23,11 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   logging.set_verbosity(logging.INFO)
-  summary = trainer.train(_CONFIG.value, _WORKDIR.value, progress=_PROGRESS.value)
+  if _CONFIG.value.get("algo", "lfa") != "lfa":  # frame-stack baselines: configs/*_{ppo,sac}_stack.py
+    from lfa_jax import baselines
+    summary = baselines.train(_CONFIG.value, _WORKDIR.value, progress=_PROGRESS.value)
+  else:
+    summary = trainer.train(_CONFIG.value, _WORKDIR.value, progress=_PROGRESS.value)
   print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()})
 
 

@@ -66,6 +66,7 @@ def load_agent(path: str | os.PathLike, step: Optional[int] = None) -> Agent:
   if not path.exists():
     raise FileNotFoundError(f"{path} does not exist; pass a training workdir or an exported params folder")
   config = ckpt_lib.load_config(path)
+  ckpt_lib.check_algo(config, "lfa", path)  # a baseline's workdir: lfa_jax.baselines.evaluate
   target = _target_params(config)
   if (path / PARAMS_DIR).exists() and step is None:
     try:

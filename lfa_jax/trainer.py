@@ -90,6 +90,9 @@ def build(config, action_space):
 
 
 def _check_schedule(config) -> None:
+  if config.get("algo", "lfa") != "lfa":
+    raise ValueError(f"algo {config.algo!r} is a frame-stack baseline: train it with lfa_jax.baselines.train "
+                     f"(bin/train.py dispatches on config.algo)")
   t = config.train
   size = t.num_envs * t.rollout_len
   if size % t.minibatch:
