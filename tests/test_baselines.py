@@ -1,0 +1,411 @@
+"""Frame-stack baselines: stacking and replay at episode ends, SAC maths against hand and numerical
+computations, target and temperature updates, PPO gradients into the CNN, bad input, and short learning runs."""
+
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import config as config_lib
+from lfa_jax import export, learner as learner_lib, metrics, networks as nets, toy, trainer
+from lfa_jax.baselines import framestack, ppo_stack, sac_stack
+
+from conftest import small_config
+
+K = 4
+FRAME = (16, 16, 1)
+STACK = (16, 16, 4)
+DISCRETE = nets.ActionSpec("discrete", 3)
+CONTINUOUS = nets.ActionSpec("continuous", 3, (-1.0, 0.0, 0.0), (1.0, 1.0, 1.0))  # CarRacing's bounds
+SPECS = {"discrete": DISCRETE, "continuous": CONTINUOUS}
+
+
+def _config(algo="sac_stack", **sac):
+  c = small_config()
+  c.algo = algo
+  c.env.frame_stack = K
+  for k, v in sac.items():
+    c.sac[k] = v
+  return c
+
+
+def _sac_state(kind, **sac):
+  c = _config(**sac)
+  spec = sac_stack.make_spec(STACK, SPECS[kind], c)
+  params = sac_stack.init_params(jax.random.PRNGKey(0), spec, float(c.sac.init_alpha))
+  return c, sac_stack.init_state(jax.random.PRNGKey(1), params, c)
+
+
+def _transitions(rng, kind, b=8):
+  spec = SPECS[kind]
+  obs = lambda: rng.integers(0, 256, (b, *STACK)).astype(np.uint8)
+  if spec.discrete:
+    actions = rng.integers(0, spec.size, b).astype(np.int32)
+  else:
+    actions = rng.uniform(spec.low, spec.high, (b, spec.size)).astype(np.float32)
+  return framestack.Transitions(obs(), actions, rng.normal(size=b).astype(np.float32),
+                                (rng.uniform(size=b) < 0.3).astype(np.float32), obs())
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_shapes_and_dtypes(kind):
+  rng = np.random.default_rng(0)
+  spec = SPECS[kind]
+  stacks = rng.integers(0, 256, (5, *STACK)).astype(np.uint8)
+  c = _config("ppo_stack")
+  params = ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, spec, c))
+  out = ppo_stack.act(params, stacks, jnp.float32(0.1), jax.random.PRNGKey(1))
+  chex.assert_shape(ppo_stack.features(params, stacks), (5, 2 * c.net.latent_dim))
+  chex.assert_shape([out.logp, out.value], (5,))
+  chex.assert_type([out.logp, out.value], jnp.float32)
+  chex.assert_shape(out.action, (5,) if spec.discrete else (5, spec.size))
+  chex.assert_type(out.action, jnp.int32 if spec.discrete else jnp.float32)
+  _, state = _sac_state(kind)
+  for a in (sac_stack.act(state.params, stacks, jax.random.PRNGKey(2)), sac_stack.act_deterministic(state.params, stacks)):
+    chex.assert_shape(a, (5,) if spec.discrete else (5, spec.size))
+    chex.assert_type(a, jnp.int32 if spec.discrete else jnp.float32)
+    if not spec.discrete:
+      assert np.all(np.asarray(a) >= spec.low) and np.all(np.asarray(a) <= spec.high)
+  # The encoder is LFA's, with the stack as input channels: only the first conv grows.
+  lfa = nets.init(jax.random.PRNGKey(0), FRAME, spec, small_config())
+  assert jax.tree_util.tree_map(jnp.shape, params.encoder)["Dense_0"] == jax.tree_util.tree_map(
+      jnp.shape, lfa.encoder)["Dense_0"]
+  with pytest.raises(ValueError, match="stacks must have shape"):
+    ppo_stack.features(params, stacks[..., :1])
+
+
+# ----------------------------------------------------------------------------- frame stacks
+
+
+def _frame(i):
+  """A 2x2x1 frame holding the integer id i (two base-256 digits)."""
+  f = np.zeros((2, 2, 1), np.uint8)
+  f[0, 0, 0], f[0, 1, 0] = divmod(i, 256)
+  return f
+
+
+def _ids(stack):
+  """[..., 2, 2, k] stack -> [..., k] ids, oldest first."""
+  return stack[..., 0, 0, :].astype(np.int64) * 256 + stack[..., 0, 1, :]
+
+
+def test_frame_stacker_starts_each_episode_with_its_own_frame():
+  st = framestack.FrameStacker(2, (2, 2, 1), K)
+  s = st.reset(np.stack([_frame(1), _frame(100)]))
+  assert s.shape == (2, 2, 2, K) and s.dtype == np.uint8
+  np.testing.assert_array_equal(_ids(s), [[1] * 4, [100] * 4])
+  for i in range(2, 6):
+    s = st.step(np.stack([_frame(i), _frame(100 + i)]), np.zeros(2, bool))
+  np.testing.assert_array_equal(_ids(s), [[2, 3, 4, 5], [102, 103, 104, 105]])
+  np.testing.assert_array_equal(_ids(st.final(np.stack([_frame(6), _frame(106)]))), [[3, 4, 5, 6], [103, 104, 105, 106]])
+  s = st.step(np.stack([_frame(50), _frame(106)]), np.array([True, False]))  # env 0 starts a new episode
+  np.testing.assert_array_equal(_ids(s), [[50] * 4, [103, 104, 105, 106]])
+  s = st.step(np.stack([_frame(51), _frame(107)]), np.zeros(2, bool))
+  np.testing.assert_array_equal(_ids(s)[0], [50, 50, 50, 51])
+
+
+def test_replay_stacks_never_cross_episodes_and_bootstrap_from_the_final_frame():
+  """Simulated episodes (ends, truncations, a crash) through a ring that wraps; every sampled stack is checked."""
+  rng = np.random.default_rng(0)
+  n, slots = 2, 23
+  replay = framestack.StackReplay(n * slots, n, (2, 2, 1), K)
+  table = {}  # frame id -> (stream, episode, t, is_final)
+  next_id = [1]
+
+  def new(stream, ep, t, final=False):
+    i = next_id[0]
+    next_id[0] += 1
+    table[i] = (stream, ep, t, final)
+    return i
+
+  ep, t = [0, 1000], [0, 0]
+  cur = [new(s, ep[s], 0) for s in range(n)]
+  replay.start(np.stack([_frame(i) for i in cur]))
+  terminated_ids = set()
+  for step in range(120):
+    actions = np.array(cur, np.int32)  # the action taken on a frame is its id
+    rewards = np.array(cur, np.float32)
+    term, trunc, crashed = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
+    obs, final = [], []
+    for s in range(n):
+      u = rng.uniform()
+      if step == 40 and s == 1:
+        crashed[s] = True
+      elif u < 0.08:
+        term[s] = True
+      elif u < 0.16:
+        trunc[s] = True
+      if term[s] or trunc[s]:
+        if term[s]:
+          terminated_ids.add(cur[s])
+        final.append(new(s, ep[s], t[s] + 1, final=True))
+      else:
+        final.append(0)
+      if term[s] or trunc[s] or crashed[s]:
+        ep[s] += 1
+        t[s] = 0
+      else:
+        t[s] += 1
+      cur[s] = new(s, ep[s], t[s])
+      obs.append(cur[s])
+      final[-1] = final[-1] or cur[s]
+    replay.add(actions, rewards, term, trunc, np.stack([_frame(i) for i in obs]),
+               np.stack([_frame(i) for i in final]), crashed)
+  assert next_id[0] > n * slots  # the ring wrapped
+  assert 0 < len(replay) < n * slots
+  b = replay.sample(np.random.default_rng(1), 4000)
+  assert b.obs.shape == (4000, 2, 2, K) and b.obs.dtype == np.uint8
+  for obs_ids, act, rew, done, nxt_ids in zip(_ids(b.obs), b.actions, b.rewards, b.terminated, _ids(b.next_obs)):
+    stream, episode, t_now, is_final = table[obs_ids[-1]]
+    assert not is_final and act == obs_ids[-1] and rew == obs_ids[-1]
+    assert [table[i][:2] for i in obs_ids] == [(stream, episode)] * K  # no frame of another episode
+    assert [table[i][2] for i in obs_ids] == [max(0, t_now - (K - 1 - j)) for j in range(K)]
+    assert [table[i][:2] for i in nxt_ids] == [(stream, episode)] * K
+    assert [table[i][2] for i in nxt_ids] == [max(0, t_now + 1 - (K - 1 - j)) for j in range(K)]
+    assert done == float(obs_ids[-1] in terminated_ids)
+  # The crashed step left no transition.
+  assert all(table[i][3] is False for i in _ids(b.obs)[:, -1])
+  state = replay.state_dict()
+  again = framestack.StackReplay(n * slots, n, (2, 2, 1), K)
+  again.load_state_dict({k: np.array(v) for k, v in state.items()})
+  assert len(again) == len(replay) - int(sum(replay.valid[s, replay._last(s)] for s in range(n)))  # pylint: disable=protected-access
+
+
+# ----------------------------------------------------------------------------- SAC maths
+
+
+def test_squashed_log_prob_matches_a_numerical_change_of_variables():
+  rng = np.random.default_rng(0)
+  low, high = np.array(CONTINUOUS.low), np.array(CONTINUOUS.high)
+  mean = rng.normal(size=(64, 3)).astype(np.float32)
+  log_std = rng.uniform(-1.5, 0.5, (64, 3)).astype(np.float32)
+  u = (mean + np.exp(log_std) * rng.normal(size=(64, 3))).astype(np.float32)
+  u = np.clip(u, -3.0, 3.0)  # keep the float64 finite differences well conditioned
+  a = np.asarray(sac_stack.squash(jnp.asarray(u), low, high), np.float64)
+  assert np.all(a >= low) and np.all(a <= high)
+  got = np.asarray(sac_stack.squashed_log_prob(mean, log_std, u, low, high))
+
+  def inverse(a):  # action -> pre-squash u, in float64
+    return np.arctanh(2.0 * (a - low) / (high - low) - 1.0)
+
+  h = 1e-7 * (high - low)
+  dudA = (inverse(a + h) - inverse(a - h)) / (2 * h)
+  u64, std = inverse(a), np.exp(log_std.astype(np.float64))
+  log_normal = -0.5 * ((u64 - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+  expected = np.sum(log_normal + np.log(np.abs(dudA)), axis=-1)
+  np.testing.assert_allclose(got, expected, rtol=1e-4, atol=2e-3)
+  # And the density integrates to one over the bounds (1-D, gas in [0, 1]).
+  grid = np.linspace(1e-6, 1 - 1e-6, 200_001)
+  ug = np.arctanh(2.0 * grid - 1.0)
+  dens = np.exp(np.asarray(sac_stack.squashed_log_prob(
+      jnp.full((grid.size, 1), 0.3), jnp.full((grid.size, 1), -0.4), jnp.asarray(ug[:, None], jnp.float32),
+      (0.0,), (1.0,)), np.float64))
+  assert abs(np.trapezoid(dens, grid) - 1.0) < 2e-3
+
+
+def test_discrete_soft_value_and_target_match_a_hand_computation():
+  logits = np.array([[0.0, 1.0, -1.0], [2.0, 0.0, 0.0]], np.float32)
+  q1 = np.array([[1.0, 2.0, 3.0], [0.5, -1.0, 4.0]], np.float32)
+  q2 = np.array([[1.5, 1.0, 2.0], [1.0, -2.0, 3.0]], np.float32)
+  alpha, gamma = 0.2, 0.9
+  rewards, terminated = np.array([1.0, -0.5], np.float32), np.array([0.0, 1.0], np.float32)
+  expected_v = []
+  for b in range(2):
+    z = np.exp(logits[b] - logits[b].max())
+    pi = z / z.sum()
+    expected_v.append(sum(pi[a] * (min(q1[b, a], q2[b, a]) - alpha * np.log(pi[a])) for a in range(3)))
+  v = sac_stack.discrete_soft_value(logits, q1, q2, alpha)
+  np.testing.assert_allclose(v, expected_v, rtol=1e-5)
+  y = sac_stack.td_target(rewards, terminated, v, gamma)
+  np.testing.assert_allclose(y, [1.0 + 0.9 * expected_v[0], -0.5], rtol=1e-5)
+
+
+def test_critic_target_of_the_network_matches_a_hand_computation():
+  c, state = _sac_state("discrete")
+  p, spec = state.params, state.params.spec
+  batch = _transitions(np.random.default_rng(0), "discrete")
+  _, (m, _) = sac_stack.critic_loss({"encoder": p.encoder, "critic": p.critic}, p, batch, jax.random.PRNGKey(0),
+                                    c.loss.gamma, 0.5)
+  f_next = np.asarray(sac_stack.features(spec, p.encoder, batch.next_obs))
+  f_next_t = np.asarray(sac_stack.features(spec, p.target_encoder, batch.next_obs))
+  logits = np.asarray(sac_stack.actor_out(spec, p.actor, f_next), np.float64)
+  q1, q2 = (np.asarray(q, np.float64) for q in sac_stack.q_values(spec, p.target_critic, f_next_t))
+  pi = np.exp(logits - logits.max(-1, keepdims=True))
+  pi /= pi.sum(-1, keepdims=True)
+  alpha = float(c.sac.init_alpha)
+  v = np.sum(pi * (np.minimum(q1, q2) - alpha * np.log(pi)), axis=-1)
+  y = 0.5 * batch.rewards + c.loss.gamma * (1 - batch.terminated) * v
+  np.testing.assert_allclose(float(m["sac/target"]), y.mean(), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_one_update_moves_the_targets_by_tau(kind):
+  c, state = _sac_state(kind, tau=0.1)
+  rng = np.random.default_rng(3)
+  # Start the targets away from the online networks, so the Polyak step is visible.
+  jiggle = lambda t: jax.tree_util.tree_map(lambda x: x + jnp.asarray(rng.normal(size=x.shape), x.dtype) * 0.1, t)
+  state = state.replace(params=state.params.replace(target_encoder=jiggle(state.params.target_encoder),
+                                                    target_critic=jiggle(state.params.target_critic)))
+  old = jax.tree_util.tree_map(np.array, state.params)
+  update = sac_stack.make_update(c)
+  new, m = update(state, _transitions(rng, kind))
+  assert int(m["nonfinite"]) == 0 and int(new.updates) == 1
+  for target, online, before in ((new.params.target_encoder, new.params.encoder, old.target_encoder),
+                                 (new.params.target_critic, new.params.critic, old.target_critic)):
+    expect = jax.tree_util.tree_map(lambda o, t: 0.1 * o + 0.9 * t, online, before)
+    chex.assert_trees_all_close(target, expect, rtol=1e-5, atol=1e-6)
+  moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), new.params.encoder, old.encoder)
+  assert max(jax.tree_util.tree_leaves(moved)) > 0  # the critic loss trains the encoder
+
+
+@pytest.mark.parametrize("scale, direction", [(1.0, +1), (0.0, -1)])
+def test_temperature_moves_towards_the_target_entropy(scale, direction):
+  """Discrete: target log(n) is above any entropy (alpha must rise); target 0 is below (alpha must fall)."""
+  c, state = _sac_state("discrete", target_entropy_scale=scale)
+  before = float(state.params.log_alpha)
+  new, m = sac_stack.make_update(c)(state, _transitions(np.random.default_rng(4), "discrete"))
+  assert np.sign(float(new.params.log_alpha) - before) == direction
+  # Continuous, at the loss: entropy below target -> d loss / d log_alpha < 0 (gradient descent raises alpha).
+  g = jax.grad(sac_stack.alpha_loss)(jnp.float32(0.0), jnp.float32(-5.0), -3.0)
+  assert float(g) < 0
+
+
+def test_ppo_loss_gradients_reach_every_conv_layer():
+  c = _config("ppo_stack")
+  params = ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c))
+  rng = np.random.default_rng(0)
+  b = 16
+  batch = ppo_stack.StackPPOBatch(
+      rng.integers(0, 256, (b, *STACK)).astype(np.uint8), rng.integers(0, 3, b).astype(np.int32),
+      np.full(b, -1.1, np.float32), rng.normal(size=b).astype(np.float32), rng.normal(size=b).astype(np.float32))
+  grads, m = jax.grad(ppo_stack.stack_ppo_loss, has_aux=True)(params, batch, c.loss)
+  assert np.isfinite(float(m["ppo/loss"]))
+  enc = grads.encoder
+  convs = [k for k in enc if k.startswith("ConvDown")]
+  assert len(convs) == len(c.net.channels)
+  for name in convs + ["Dense_0"]:
+    assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree_util.tree_leaves(enc[name])), name
+
+
+def test_ppo_update_is_one_jit_and_learns_a_fixed_batch():
+  c = _config("ppo_stack")
+  c.train.minibatch = 8
+  state = ppo_stack.init_state(jax.random.PRNGKey(1),
+                               ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c)), c)
+  rng = np.random.default_rng(0)
+  t, n = 4, 4
+  ro = ppo_stack.StackRollout(
+      rng.integers(0, 256, (t, n, *STACK)).astype(np.uint8), rng.integers(0, 3, (t, n)).astype(np.int32),
+      np.full((t, n), -np.log(3), np.float32), np.zeros((t, n), np.float32), rng.normal(size=(t, n)).astype(np.float32),
+      np.full((t, n), 0.99, np.float32), np.zeros(n, np.float32))
+  update = ppo_stack.make_update(c)
+  enc0 = jax.tree_util.tree_map(np.array, state.params.encoder)
+  state, m = update(state, ro)
+  assert int(state.updates) == 1 and int(m["nonfinite"]) == 0
+  assert max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+      lambda a, b: float(np.abs(np.asarray(a) - b).max()), state.params.encoder, enc0))) > 0
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_stack_size_below_one_is_rejected():
+  c = _config("ppo_stack")
+  c.env.frame_stack = 0
+  with pytest.raises(ValueError, match="frame_stack must be an integer >= 1"):
+    config_lib.validate(c)
+  with pytest.raises(ValueError, match=">= 1"):
+    framestack.FrameStacker(2, FRAME, 0)
+  with pytest.raises(ValueError, match=">= 1"):
+    framestack.StackReplay(100, 2, FRAME, -1)
+  lfa = small_config()
+  lfa.env.frame_stack = 4
+  with pytest.raises(ValueError, match="takes no frame stack"):
+    config_lib.validate(lfa)
+  lfa.env.frame_stack, lfa.algo = 1, "dreamer"
+  with pytest.raises(ValueError, match="unknown algo"):
+    config_lib.validate(lfa)
+
+
+def _tiny(name, **over):
+  c = config_lib.load_config_file(name)
+  c.train.total_steps = 512
+  c.eval.every = 512
+  c.eval.episodes = 2
+  c.log.checkpoint_every = 512
+  for k, v in over.items():
+    group, key = k.split(".")
+    c[group][key] = v
+  return c
+
+
+def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
+  wd = tmp_path / "ppo"
+  summary = ppo_stack.train(_tiny("smoke_ppo_stack"), str(wd), progress=False)
+  assert summary["env_steps"] == 512 and json.loads((wd / "config.json").read_text())["algo"] == "ppo_stack"
+  config, params, _ = ppo_stack.load(wd)
+  assert config.algo == "ppo_stack" and params.spec.obs_shape == (32, 32, 4)
+  with pytest.raises(ckpt_lib.CheckpointError, match="algo 'ppo_stack', but it is being loaded as 'sac_stack'"):
+    sac_stack.load(wd)
+  with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
+    export.load_agent(wd)
+  with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'sac_stack'"):
+    sac_stack.train(_tiny("smoke_sac_stack"), str(wd), progress=False)
+  with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
+    trainer.Trainer(_tiny("smoke"), str(wd), progress=False)
+  with pytest.raises(ValueError, match="frame-stack baseline"):
+    trainer.train(_tiny("smoke_ppo_stack"), str(tmp_path / "other"), progress=False)
+
+
+def test_workdirs_from_before_algo_existed_still_resume(tmp_path):
+  c = _tiny("smoke")
+  ckpt_lib.write_config(tmp_path, c)
+  saved = json.loads((tmp_path / "config.json").read_text())
+  for key in ("algo",):
+    del saved[key]
+  del saved["env"]["frame_stack"], saved["sac"]
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  ckpt_lib.write_config(tmp_path, c)  # no error: the new keys sit at their defaults
+  c.env.frame_stack = 1
+  c.sac.tau = 0.5
+  with pytest.raises(ckpt_lib.CheckpointError, match="sac.tau"):
+    ckpt_lib.write_config(tmp_path, c)
+
+
+# ----------------------------------------------------------------------------- learning
+
+
+def _late_eval(wd):
+  return [r["eval/return_mean"] for r in metrics.read_metrics(wd) if "eval/return_mean" in r]
+
+
+def test_sac_stack_learns_the_toy_motion_task_and_resumes(tmp_path):
+  """4 frames reveal the square's heading; one frame cannot (random 16, best single frame ~16.2, optimum 31.5)."""
+  c = _tiny("smoke_sac_stack", **{"train.total_steps": 1280, "eval.every": 1280, "log.checkpoint_every": 640})
+  summary = sac_stack.train(c, str(tmp_path / "sac"), progress=False)
+  print("sac_stack toy:", summary)
+  assert summary["env_steps"] == 1280
+  assert summary["last_eval"] > toy.single_frame_return(32, 32) + 8.0
+  # Resuming with a larger budget continues from the checkpoint, replay included.
+  c.train.total_steps = 1536
+  again = sac_stack.Trainer(c, str(tmp_path / "sac"), progress=False)
+  assert again.env_steps == 1280 and len(again.replay) > 1000
+  again.vec.close()
+  again.metrics.close()
+  again.checkpointer.close()
+
+
+def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
+  c = _tiny("smoke_ppo_stack", **{"train.total_steps": 8192, "eval.every": 8192, "log.checkpoint_every": 8192,
+                                  "eval.episodes": 8})
+  summary = ppo_stack.train(c, str(tmp_path / "ppo"), progress=False)
+  print("ppo_stack toy:", summary)
+  assert summary["env_steps"] == 8192
+  assert summary["last_eval"] > toy.single_frame_return(32, 32) + 6.0
