@@ -68,11 +68,16 @@ def _rollout_frames(workdir, steps, seed):
   prev_a = np.zeros((1,) if spec.action.discrete else (1, spec.action.size),
                     np.int32 if spec.action.discrete else np.float32)
   first = np.ones(1, bool)
+  carry = {"carry": nets.initial_carry(spec, 1)} if spec.recurrent else {}  # rnn_pred's LSTM carry
   rec = {"obs": [], "mu": [], "recon": [], "pred": [], "reward": []}
   decode = jax.jit(nets.decode)
-  predict = jax.jit(nets.predict) if spec.use_predictor else None
+  if spec.recurrent:  # one LSTM step from the carry after this step, on (mu_t, a_t)
+    step = jax.jit(nets.predict_step)
+    predict = lambda params, mu, action: step(params, out.carry, mu, action)[1]
+  else:
+    predict = jax.jit(nets.predict) if spec.use_predictor else None
   for _ in range(steps):
-    out = act(params, obs[None], prev_mu, prev_a, first, np.float32(0), jax.random.PRNGKey(0))
+    out = act(params, obs[None], prev_mu, prev_a, first, np.float32(0), jax.random.PRNGKey(0), **carry)
     rec["obs"].append(obs)
     rec["mu"].append(np.asarray(out.mu[0]))
     rec["recon"].append(np.asarray(decode(params, out.mu))[0])
@@ -84,6 +89,8 @@ def _rollout_frames(workdir, steps, seed):
     obs, r, term, trunc, _ = env.step(a)
     rec["reward"].append(r)
     prev_mu, prev_a, first = out.mu, out.action, np.zeros(1, bool)
+    if spec.recurrent:
+      carry = {"carry": out.carry}
     if term or trunc:
       break
   env.close()
