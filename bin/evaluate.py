@@ -3,6 +3,7 @@
 
   python bin/evaluate.py --workdir runs/takecover --episodes 100 --out eval.json
   python bin/evaluate.py --workdir results/takecover --video takecover.mp4
+  python bin/evaluate.py --workdir runs/ablate/joint --seed_index 2   # one seed of a multi-seed run
 
 Needs only the workdir: its config.json and checkpoints/ (or params/, the exported
 params without optimiser state; see `lfa_jax.export`). Seeds default to the
@@ -24,6 +25,8 @@ _SEEDS = flags.DEFINE_list("seeds", None, "Explicit episode seeds (overrides --e
 _OUT = flags.DEFINE_string("out", None, "Write the returns and summary as JSON here.")
 _VIDEO = flags.DEFINE_string("video", None, "Record episode 0 as an mp4: frame | reconstruction | predicted next frame.")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 100_000, "Step cap per episode.")
+_SEED_INDEX = flags.DEFINE_integer("seed_index", None, "Multi-seed workdir (bin/ablate.py): evaluate the seed at "
+                                   "this position of its seeds.json alone.")
 flags.mark_flag_as_required("workdir")
 
 
@@ -55,6 +58,16 @@ def _saved_algo() -> str:
     return ckpt_lib.DEFAULT_ALGO  # load_agent below reports what is wrong with the workdir
 
 
+def _load_agent():
+  from lfa_jax import multiseed
+  if _SEED_INDEX.value is not None:
+    return multiseed.load_seed_agent(_WORKDIR.value, _SEED_INDEX.value, step=_STEP.value)
+  if multiseed.is_multiseed_workdir(_WORKDIR.value):
+    raise export.CheckpointError(f"{_WORKDIR.value} is a multi-seed workdir (seeds "
+                                 f"{multiseed.read_seeds(_WORKDIR.value)}): pass --seed_index i")
+  return export.load_agent(_WORKDIR.value, step=_STEP.value)
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
@@ -62,7 +75,7 @@ def main(argv):
   if algo != "lfa":
     return _evaluate_baseline(algo)
   try:
-    agent = export.load_agent(_WORKDIR.value, step=_STEP.value)
+    agent = _load_agent()
   except (export.CheckpointError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
