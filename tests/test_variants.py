@@ -10,6 +10,8 @@ The BPTT tests compare `sequence_prediction_loss` with independent computations:
 a Python loop of single LSTM steps, and separate runs on each episode segment.
 """
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -17,9 +19,11 @@ import numpy as np
 import pytest
 
 from conftest import small_config
+from lfa_jax import actor as actor_lib
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
 from lfa_jax import networks as nets
+from lfa_jax import toy
 from lfa_jax import trainer as trainer_lib
 from lfa_jax.replay import ReplayBuffer
 
@@ -160,6 +164,31 @@ def test_rnn_pred_acting_matches_the_sequence_model(stages):
   assert cont.any()
   np.testing.assert_allclose(r.zhat[1:][cont], preds[:-1][cont], rtol=1e-4, atol=1e-5)
   np.testing.assert_array_equal(r.zhat[r.is_first], r.mu[r.is_first])
+
+
+def test_actor_threads_the_carry_across_episode_ends():
+  """Episodes of 5 steps inside rollouts of 12, run twice: the carry resets at each episode start
+  (act_fn zeroes it where is_first) and carries over between rollouts."""
+  c = small_config(lstm_hidden=LSTM_HIDDEN)
+  c.variant = "rnn_pred"
+  params = nets.init(jax.random.PRNGKey(5), (16, 16, 1), nets.ActionSpec("discrete", 2), c)
+  env_fns = [functools.partial(toy.MovingSquareEnv, seed=i, episode_length=5, speed=1, square_size=4,
+                               image_size=16) for i in range(2)]
+  with actor_lib.Actor(env_fns, learner_lib.make_act_fn(), 12, num_workers=0, latent_dim=D,
+                       carry_dim=nets.carry_dim(c)) as actor:
+    rollouts = [actor.collect(params, np.float32(0.0), jax.random.PRNGKey(k)) for k in range(2)]
+  r = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *[ro._replace(timing=None) for ro in rollouts])
+  assert r.is_first[0].all() and r.is_first[5].all() and not r.is_first[12].any()  # an episode spans both
+  to_bt = lambda a: np.swapaxes(a, 0, 1)
+  preds = np.swapaxes(np.asarray(nets.predict_sequence(params, to_bt(r.mu), to_bt(r.actions), to_bt(r.is_first))),
+                      0, 1)
+  cont = ~r.is_first[1:]
+  np.testing.assert_allclose(r.zhat[1:][cont], preds[:-1][cont], rtol=1e-4, atol=1e-5)
+  np.testing.assert_array_equal(r.zhat[r.is_first], r.mu[r.is_first])
+  assert np.all(r.final_values[r.truncated] != 0)  # the bootstrap at each episode cut ran (with the carry)
+  with pytest.raises(ValueError, match="carry"):
+    learner_lib.make_act_fn()(params, r.obs[0], r.mu[0], r.actions[0], r.is_first[0], np.float32(0.0),
+                              jax.random.PRNGKey(0))
 
 
 # ----------------------------------------------------------------------------- rnn_pred: truncated BPTT
