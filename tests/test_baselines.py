@@ -386,6 +386,7 @@ def _late_eval(wd):
   return [r["eval/return_mean"] for r in metrics.read_metrics(wd) if "eval/return_mean" in r]
 
 
+@pytest.mark.slow
 def test_sac_stack_learns_the_toy_motion_task_and_resumes(tmp_path):
   """4 frames reveal the square's heading; one frame cannot (random 16, best single frame ~16.2, optimum 31.5)."""
   c = _tiny("smoke_sac_stack", **{"train.total_steps": 1280, "eval.every": 1280, "log.checkpoint_every": 640})
@@ -402,6 +403,7 @@ def test_sac_stack_learns_the_toy_motion_task_and_resumes(tmp_path):
   again.checkpointer.close()
 
 
+@pytest.mark.slow
 def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
   c = _tiny("smoke_ppo_stack", **{"train.total_steps": 8192, "eval.every": 8192, "log.checkpoint_every": 8192,
                                   "eval.episodes": 8})
