@@ -127,8 +127,11 @@ class Checkpointer:
         pp.LatestN(n=keep),
         pp.BestN(get_metric_fn=lambda m: m[BEST_METRIC], n=1, keep_checkpoints_without_metrics=False),
     ])
+    # best_fn makes orbax write each checkpoint's metrics to disk (without it they live only in
+    # memory, so a resumed run forgets which checkpoint was best) and makes best_step() use them.
     options = ocp.CheckpointManagerOptions(
-        preservation_policy=policy, enable_async_checkpointing=False, create=create)
+        preservation_policy=policy, best_fn=lambda m: m[BEST_METRIC], best_mode="max",
+        enable_async_checkpointing=False, create=create)
     self.manager = ocp.CheckpointManager(self.directory, options=options)
 
   def latest_step(self) -> Optional[int]:
