@@ -1,0 +1,163 @@
+"""lfa_jax.stats against independent computations, and bin/report.py on a hand-made ablation folder."""
+
+import csv
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import special
+
+from lfa_jax import stats
+
+ROOT = Path(__file__).resolve().parents[1]
+A = np.array([950.0, 930.0, 975.0, 940.0, 960.0])
+B = np.array([780.0, 800.0, 760.0, 790.0, 770.0])
+T_975_DF4 = 2.7764451051977987  # Student t quantile 0.975 at 4 degrees of freedom (tables)
+
+
+def _report():
+  spec = importlib.util.spec_from_file_location("lfa_report", ROOT / "bin" / "report.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
+
+
+def test_describe_is_mean_sample_std_and_t_interval():
+  d = stats.describe(A)
+  mean = sum(A) / 5
+  sd = math.sqrt(sum((x - mean) ** 2 for x in A) / 4)
+  assert d.n == 5 and d.mean == pytest.approx(mean) and d.std == pytest.approx(sd)
+  half = T_975_DF4 * sd / math.sqrt(5)
+  assert (d.ci_low, d.ci_high) == pytest.approx((mean - half, mean + half))
+  one = stats.describe([3.0])
+  assert one.mean == 3.0 and math.isnan(one.std) and math.isnan(one.ci_low)
+
+
+def test_paired_t_test_matches_the_hand_formula():
+  t = stats.paired_test(B, A)
+  d = B - A
+  n = d.size
+  mean = d.sum() / n
+  sd = math.sqrt(((d - mean) ** 2).sum() / (n - 1))
+  t_hand = mean / (sd / math.sqrt(n))
+  # Two-sided p of Student's t: the regularised incomplete beta I_{df/(df+t^2)}(df/2, 1/2).
+  df = n - 1
+  p_hand = special.betainc(df / 2, 0.5, df / (df + t_hand ** 2))
+  assert t.t == pytest.approx(t_hand) and t.p == pytest.approx(p_hand) and t.df == 4
+  assert t.mean_diff == pytest.approx(mean)
+  half = T_975_DF4 * sd / math.sqrt(n)
+  assert (t.ci_low, t.ci_high) == pytest.approx((mean - half, mean + half))
+  assert t.d == pytest.approx(mean / sd)  # Cohen's d_z
+  assert t.d < 0 and t.p < 0.001
+
+
+def test_cohens_d_bonferroni_and_degenerate_cases():
+  assert stats.cohens_d_paired([1.0, 2.0, 3.0], [0.0, 0.0, 0.0]) == pytest.approx(2.0 / 1.0)
+  assert math.isnan(stats.cohens_d_paired([1.0, 2.0], [0.0, 1.0]))  # no spread in the differences
+  assert stats.bonferroni(0.01, 3) == pytest.approx(0.03)
+  assert stats.bonferroni(0.4, 3) == 1.0
+  assert math.isnan(stats.bonferroni(float("nan"), 3))
+  with pytest.raises(ValueError, match="same length"):
+    stats.paired_test([1.0, 2.0], [1.0])
+
+
+@pytest.mark.parametrize("n", [4, 5, 8, 12])
+def test_iqm_is_the_mean_of_the_middle_half(n):
+  x = np.random.default_rng(n).normal(size=n) * 100
+  cut = int(0.25 * n)  # scipy trims int(proportion * n) from each end, as rliable does
+  assert stats.iqm(x) == pytest.approx(np.sort(x)[cut:n - cut].mean())
+  grid = x.reshape(-1, 2) if n % 2 == 0 else x[:, None]
+  assert stats.iqm(grid) == pytest.approx(stats.iqm(x))  # over all runs and tasks
+
+
+def test_stratified_bootstrap_matches_a_plain_loop_and_is_reproducible():
+  scores = np.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0], [7.0, 35.0], [4.0, 90.0]])
+  reps = 400
+  got = stats.stratified_bootstrap_ci(scores, reps=reps, seed=3)
+  assert got == stats.stratified_bootstrap_ci(scores, reps=reps, seed=3)
+  # The same resampling written as a loop: runs drawn with replacement within each task (column).
+  rng = np.random.default_rng(3)
+  idx = rng.integers(0, 5, size=(reps, 5, 2))
+  estimates = []
+  for r in range(reps):
+    sample = np.stack([scores[idx[r, :, k], k] for k in range(2)], axis=1)
+    s = np.sort(sample.ravel())
+    estimates.append(s[2:8].mean())  # IQM of 10 values: trim 2 from each end
+  assert got == pytest.approx(tuple(np.percentile(estimates, [2.5, 97.5])))
+  assert got[0] <= stats.iqm(scores) <= got[1]
+  assert stats.stratified_bootstrap_ci(np.full(5, 7.0), reps=100) == (7.0, 7.0)
+  assert all(math.isnan(v) for v in stats.stratified_bootstrap_ci([1.0], reps=10))
+
+
+def test_mean_band():
+  grid = np.array([[0.0, 2.0], [2.0, 4.0]])
+  mean, half = stats.mean_band(grid)
+  np.testing.assert_allclose(mean, [1.0, 3.0])
+  np.testing.assert_allclose(half, 12.706204736174707 * math.sqrt(2.0) / math.sqrt(2))  # t_0.975(1) * sd / sqrt(n)
+
+
+def _fake_ablation(root: Path, finals: dict, total=2000, missing=()):
+  """An ablate.py folder: per variant seeds.json, summary.json, config.json, seed_<s>/metrics.jsonl."""
+  for variant, values in finals.items():
+    wd = root / variant
+    seeds = list(values)
+    wd.mkdir(parents=True)
+    (wd / "seeds.json").write_text(json.dumps({"seeds": seeds}))
+    (wd / "config.json").write_text(json.dumps({"env_name": "takecover", "variant": variant,
+                                                "train": {"total_steps": total}, "eval": {"episodes": 10}}))
+    (wd / "summary.json").write_text(json.dumps({"wall_s": 7200.0, "total_steps": total, "seeds": seeds,
+                                                 "seed_exec": "loop", "backend": "cpu"}))
+    for s, v in values.items():
+      if (variant, s) in missing:
+        continue
+      (wd / f"seed_{s}").mkdir()
+      recs = [{"step": 1000, "eval/return_mean": v / 2}, {"step": 1500, "train/episode_return": 1.0},
+              {"step": total, "eval/return_mean": v}]
+      (wd / f"seed_{s}" / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+
+
+SEEDS = (0, 42, 123, 456, 789)
+
+
+def test_report_writes_table4_layout_and_statistics(tmp_path):
+  finals = {"joint": dict(zip(SEEDS, A)), "nodp": dict(zip(SEEDS, B)),
+            "fixedrep": dict(zip(SEEDS, A - np.array([100.0, 120.0, 90.0, 130.0, 110.0])))}
+  _fake_ablation(tmp_path / "ablate", finals)
+  out = tmp_path / "out"
+  assert _report().main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "2000"]) == 0
+  md = (out / "ablations.md").read_text()
+  assert "| Variant | Take Cover | Time (h) |" in md
+  assert f"| NoDP | {B.mean():.1f} ± {B.std(ddof=1):.1f} | 2.00 |" in md
+  assert "Missing" not in md
+  rows = {r["variant"]: r for r in csv.DictReader(open(out / "ablations.csv"))}
+  assert list(rows) == ["nodp", "fixedrep", "joint"]  # the paper's row order
+  t = stats.paired_test(B, A)
+  assert float(rows["nodp"]["t"]) == pytest.approx(t.t)
+  assert float(rows["nodp"]["p_bonferroni"]) == pytest.approx(min(1.0, 2 * t.p))
+  assert float(rows["nodp"]["cohens_d"]) == pytest.approx(t.d)
+  assert float(rows["joint"]["iqm"]) == pytest.approx(np.sort(A)[1:4].mean())
+  assert rows["joint"]["p"] == ""
+  assert (out / "ablations.png").stat().st_size > 0
+
+
+def test_report_names_missing_seeds_instead_of_averaging(tmp_path, capsys):
+  finals = {"joint": dict(zip(SEEDS, A)), "nodp": dict(zip(SEEDS, B))}
+  _fake_ablation(tmp_path / "ablate", finals, missing={("nodp", 456)})
+  # An unfinished seed: its last evaluation is before total_steps.
+  path = tmp_path / "ablate" / "joint" / "seed_789" / "metrics.jsonl"
+  path.write_text(json.dumps({"step": 1000, "eval/return_mean": 5.0}) + "\n")
+  out = tmp_path / "out"
+  report = _report()
+  assert report.main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "100"]) == 1
+  err = capsys.readouterr().err
+  assert "nodp: seed 456 no evaluation" in err and "joint: seed 789 unfinished" in err
+  assert not (out / "ablations.md").exists()
+  assert report.main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "100", "--allow_missing"]) == 0
+  md = (out / "ablations.md").read_text()
+  assert "Missing seeds" in md and "456 (no evaluation)" in md and "789 (unfinished" in md
+  assert "(n=4 of 5)" in md
+  rows = {r["variant"]: r for r in csv.DictReader(open(out / "ablations.csv"))}
+  assert rows["nodp"]["pairs"] == "3"  # only seeds both variants finished are paired
