@@ -16,7 +16,8 @@ Per cell:
                  the baselines the host-side frame stacking (median of --repeats)
   train s/100k   EXTRAPOLATED: wall-clock of --train_steps steps of the real training
                  loop (envs included; the first iteration, which compiles, excluded),
-                 scaled to 100,000 steps. LFA's Stage 1 is measured apart (a short
+                 scaled to 100,000 steps. SAC is timed in its update phase (its first
+                 sac.learning_starts steps, random and without updates, cost less). LFA's Stage 1 is measured apart (a short
                  collection and two pre-training epochs, the second timed) and extrapolated to its config
                  (pretrain_steps, pretrain_epochs), then amortised over total_steps.
   peak RSS       the child's peak resident host memory during that short run
@@ -230,8 +231,12 @@ def _child(args) -> None:
   row = {"env": env, "algo": algo, "params": counts["total"], "param_counts": counts,
          "act_ms_b1": 1e3 * timed(1, repeats), "act_ms_bN": 1e3 * timed(n, repeats), "num_envs": n,
          "replay_bytes_at_capacity": replay_bytes, "backend": jax.default_backend()}
+  if algo == "sac_stack" and "rollout_len" not in sizes:
+    # An iteration only sets SAC's logging granularity: make it ~64 updates, not num_envs x 256 of them.
+    config.train.rollout_len = max(1, 64 * int(config.sac.update_every) // n)
   rollout = n * int(config.train.rollout_len)
-  train_steps = int(sizes.get("train_steps", 5 * rollout))
+  default_steps = 5 * rollout if algo != "sac_stack" else min(int(config.sac.learning_starts), rollout) + 6 * rollout
+  train_steps = int(sizes.get("train_steps", default_steps))
   row.update(_train_rate(config, algo, train_steps, sizes))
   row["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
   stats = jax.devices()[0].memory_stats() if jax.default_backend() == "gpu" else None

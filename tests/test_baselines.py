@@ -368,9 +368,7 @@ def test_workdirs_from_before_algo_existed_still_resume(tmp_path):
   c = _tiny("smoke")
   ckpt_lib.write_config(tmp_path, c)
   saved = json.loads((tmp_path / "config.json").read_text())
-  for key in ("algo",):
-    del saved[key]
-  del saved["env"]["frame_stack"], saved["sac"]
+  del saved["algo"], saved["env"]["frame_stack"], saved["sac"]
   (tmp_path / "config.json").write_text(json.dumps(saved))
   ckpt_lib.write_config(tmp_path, c)  # no error: the new keys sit at their defaults
   c.env.frame_stack = 1
@@ -411,3 +409,29 @@ def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
   print("ppo_stack toy:", summary)
   assert summary["env_steps"] == 8192
   assert summary["last_eval"] > toy.single_frame_return(32, 32) + 6.0
+
+
+def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack(tmp_path):
+  """Toy episodes truncate every 32 steps in all envs at once: discounts 0 there, a value bootstrap in the
+  reward, and the next stack holds only the new episode's first frame."""
+  c = _tiny("smoke_ppo_stack")
+  tr = ppo_stack.Trainer(c, str(tmp_path / "ro"), progress=False)
+  try:
+    ro = tr.collect()
+  finally:
+    tr.vec.close()
+    tr.metrics.close()
+    tr.checkpointer.close()
+  t_len, n = c.train.rollout_len, c.train.num_envs
+  chex.assert_shape(ro.obs, (t_len, n, 32, 32, K))
+  ends = np.arange(t_len) % 32 == 31
+  np.testing.assert_array_equal(ro.discounts[ends], 0.0)
+  np.testing.assert_allclose(ro.discounts[~ends], c.loss.gamma)
+  raw = ro.rewards[ends]
+  assert np.all(np.abs(raw - np.round(raw)) > 1e-6)  # {0, 1} plus gamma * V(final stack)
+  np.testing.assert_array_equal(ro.rewards[~ends], np.round(ro.rewards[~ends]))  # the toy's own 0 / 1
+  for t in np.flatnonzero(ends)[:-1] + 1:  # first step of the next episode: four copies of one frame
+    frames = ro.obs[t]
+    for j in range(1, K):
+      np.testing.assert_array_equal(frames[..., j], frames[..., 0])
+  assert not all(np.array_equal(ro.obs[5][..., j], ro.obs[5][..., 0]) for j in range(1, K))
