@@ -1,0 +1,172 @@
+#!/usr/bin/env python
+"""Seeds in one process vs separate runs: wall-clock per 10,000 env steps, its ratios and where it goes.
+
+  python bin/bench_seeds.py --config configs/takecover_cpu.py --steps 20000 \\
+      --set train.pretrain_steps=10000 --set train.pretrain_epochs=1
+  python bin/bench_seeds.py --config configs/smoke.py --steps 1024 --seeds 0,1 \\
+      --set train.pretrain_steps=512 --set train.pretrain_epochs=1          # a smoke test
+
+One run measures, each in a fresh child process (the parent times it, so process start,
+imports and XLA compiles are included, as a user pays them):
+
+  * N seeds in one process (`lfa_jax.multiseed`) under each --execs choice;
+  * N seeds run one after another as separate single-seed processes (`lfa_jax.trainer`);
+  * 1 seed alone: the first of those separate runs.
+
+Every run trains --steps env steps per seed (train.total_steps; Stage 1 included) and
+evaluates at its end. "s / 10k" is the wall-clock to advance every seed of the setting by
+10,000 steps. Where the time goes, from the runs' metrics.jsonl: env (actor blocked on the
+environments, Stage 2), actor (act_fn calls and host copies, Stage 2), learner (PPO +
+representation updates + pre-training epochs; in one process these are the one call for
+all seeds) and other (the rest: start-up, compiles, Stage 1 collection, evaluation,
+checkpoints, replay). Goals (issue 6): N seeds in one process <= 0.9x N separate runs on
+CPU; < 2x one seed on a GPU.
+"""
+
+import argparse
+import ast
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve()
+
+
+def _parse_value(text: str):
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def make_config(path: str, steps: int, overrides):
+  from lfa_jax import config as config_lib
+  c = config_lib.load_config_file(path)
+  c.train.total_steps = int(steps)
+  c.log.tensorboard = False
+  c.log.checkpoint_every = 10 ** 12  # checkpoints at stage ends and the final evaluation only
+  for item in overrides:
+    key, _, value = item.partition("=")
+    node = c
+    *groups, leaf = key.split(".")
+    for g in groups:
+      node = node[g]
+    node[leaf] = _parse_value(value)
+  return config_lib.validate(c)
+
+
+# ----------------------------------------------------------------------------- child processes
+
+
+def child(kind: str, workdir: str, seeds, seed_exec: str) -> None:
+  from lfa_jax import checkpoint as ckpt_lib
+  from lfa_jax import multiseed, trainer
+  config = ckpt_lib.load_config(Path(workdir) / "base")
+  if kind == "single":
+    trainer.train(multiseed.seed_config(config, seeds[0]), workdir, progress=False)
+  else:
+    multiseed.train(config, seeds, workdir, progress=False, seed_exec=seed_exec)
+
+
+def _run_child(kind: str, workdir: Path, config, seeds, seed_exec: str = "loop") -> float:
+  from lfa_jax import checkpoint as ckpt_lib
+  workdir.mkdir(parents=True, exist_ok=True)
+  ckpt_lib.write_config(workdir / "base", config)
+  cmd = [sys.executable, str(HERE), "--child", kind, "--child_workdir", str(workdir),
+         "--seeds", ",".join(map(str, seeds)), "--child_exec", seed_exec]
+  tick = time.perf_counter()
+  res = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+  wall = time.perf_counter() - tick
+  if res.returncode:
+    print(res.stdout[-4000:], file=sys.stderr)
+    raise SystemExit(f"child {kind} {seed_exec} seeds {seeds} failed (rc {res.returncode})")
+  return wall
+
+
+def _split(metric_dirs, shared_learner: bool) -> dict:
+  """env / actor / learner seconds summed from the runs' metrics.jsonl."""
+  from lfa_jax import metrics as metrics_lib
+  out = {"env": 0.0, "actor": 0.0, "learner": 0.0}
+  for i, d in enumerate(metric_dirs):
+    for r in metrics_lib.read_metrics(d):
+      out["env"] += float(r.get("time/env_s", 0.0))
+      out["actor"] += float(r.get("time/act_s", 0.0))
+      if i == 0 or not shared_learner:  # one process: one learner call for all seeds, logged by each
+        out["learner"] += float(r.get("time/ppo_s", 0.0)) + float(r.get("time/rep_s", 0.0)) + \
+            float(r.get("pretrain/epoch_s", 0.0))
+  return out
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--config", default="configs/takecover_cpu.py")
+  p.add_argument("--seeds", default="0,42,123,456,789")
+  p.add_argument("--steps", type=int, default=20_000, help="env steps per seed (train.total_steps)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
+  p.add_argument("--execs", default="vmap,map,loop", help="seed_exec choices to measure")
+  p.add_argument("--no_separate", action="store_true", help="skip the separate-process runs (and 1 seed alone)")
+  p.add_argument("--workdir", default="/tmp/lfa_bench_seeds")
+  p.add_argument("--out", default=None, help="also write the results as JSON here")
+  p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+  p.add_argument("--child_workdir", default=None, help=argparse.SUPPRESS)
+  p.add_argument("--child_exec", default="loop", help=argparse.SUPPRESS)
+  a = p.parse_args(argv)
+  from lfa_jax import multiseed
+  seeds = multiseed.check_seeds(a.seeds.split(","))
+  if a.child:
+    child(a.child, a.child_workdir, seeds, a.child_exec)
+    return 0
+  execs = [e for e in a.execs.split(",") if e]
+  for e in execs:
+    multiseed.resolve_seed_exec(e)
+  config = make_config(a.config, a.steps, a.set)
+  root = Path(a.workdir) / time.strftime("%Y%m%d-%H%M%S")
+  import jax
+  print(f"config {a.config} ({config.env_name}, {config.variant}), {a.steps} steps per seed, seeds {seeds}, "
+        f"backend {jax.default_backend()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; workdirs {root}",
+        flush=True)
+  n = len(seeds)
+  rows = {}
+  for e in execs:
+    wd = root / f"multi_{e}"
+    wall = _run_child("multi", wd, config, seeds, e)
+    rows[f"{n} seeds, one process, {e}"] = {"wall_s": wall, "seed_steps": a.steps,
+                                          **_split([wd / f"seed_{s}" for s in seeds], True)}
+    print(f"  {n} seeds {e}: {wall:.1f} s", flush=True)
+  if not a.no_separate:
+    walls, splits = [], []
+    for s in seeds:
+      wd = root / f"single_{s}"
+      walls.append(_run_child("single", wd, config, [s]))
+      splits.append(_split([wd], False))
+      print(f"  seed {s} alone: {walls[-1]:.1f} s", flush=True)
+    rows["1 seed alone"] = {"wall_s": walls[0], "seed_steps": a.steps, **splits[0]}
+    rows[f"{n} seeds, separate processes"] = {"wall_s": float(sum(walls)), "seed_steps": a.steps,
+                                              **{k: sum(sp[k] for sp in splits) for k in splits[0]}}
+  sep = rows.get(f"{n} seeds, separate processes", {}).get("wall_s")
+  one = rows.get("1 seed alone", {}).get("wall_s")
+  print(f"\nwall-clock per 10,000 env steps of every seed ({a.steps} steps per seed, compiles included)")
+  print(f"{'setting':34s} {'wall s':>8s} {'s/10k':>8s} {'/separate':>9s} {'/1 seed':>8s} "
+        f"{'env':>6s} {'actor':>6s} {'learner':>7s} {'other':>6s}")
+  for name, r in rows.items():
+    per10k = r["wall_s"] * 10_000 / r["seed_steps"]
+    other = max(r["wall_s"] - r["env"] - r["actor"] - r["learner"], 0.0)
+    pct = lambda x: f"{100 * x / r['wall_s']:5.1f}%"
+    r.update({"s_per_10k": per10k, "other": other, "vs_separate": r["wall_s"] / sep if sep else None,
+              "vs_one_seed": r["wall_s"] / one if one else None})
+    ratio = lambda x: f"{x:.2f}x" if x else "-"
+    print(f"{name:34s} {r['wall_s']:8.1f} {per10k:8.1f} {ratio(r['vs_separate']):>9s} {ratio(r['vs_one_seed']):>8s} "
+          f"{pct(r['env'])} {pct(r['actor'])} {pct(r['learner']):>7s} {pct(other)}")
+  if a.out:
+    Path(a.out).write_text(json.dumps({"config": a.config, "steps": a.steps, "seeds": seeds, "overrides": a.set,
+                                       "backend": jax.default_backend(), "rows": rows}, indent=2))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
