@@ -435,3 +435,15 @@ def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack(t
     for j in range(1, K):
       np.testing.assert_array_equal(frames[..., j], frames[..., 0])
   assert not all(np.array_equal(ro.obs[5][..., j], ro.obs[5][..., 0]) for j in range(1, K))
+
+
+def test_train_seeds_writes_one_workdir_per_seed(tmp_path):
+  from lfa_jax import baselines
+  c = _tiny("smoke_sac_stack", **{"train.total_steps": 256, "eval.every": 256, "eval.episodes": 1})
+  out = baselines.train_seeds(c, [0, 42], tmp_path, progress=False)
+  assert sorted(out) == [0, 42] and all(v["env_steps"] == 256 for v in out.values())
+  for s in (0, 42):
+    saved = json.loads((tmp_path / f"seed_{s}" / "config.json").read_text())
+    assert saved["seed"] == s and saved["algo"] == "sac_stack"
+    assert any("eval/return_mean" in r for r in metrics.read_metrics(tmp_path / f"seed_{s}"))
+  assert c.seed == 0  # the caller's config is not mutated

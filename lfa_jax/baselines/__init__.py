@@ -51,3 +51,31 @@ def evaluate(workdir, seeds: Optional[Sequence[int]] = None, episodes: int = 10,
   return {"env": config.env_name, "algo": algo, "source": source, "seeds": [int(s) for s in seeds],
           "returns": [float(r) for r in returns], "mean": float(np.mean(returns)), "std": float(np.std(returns)),
           "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
+
+
+def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True) -> dict:
+  """Trains `config` once per seed, one after another, into `<workdir>/seed_<s>/` (each a full workdir).
+
+  That is the per-seed layout `bin/report.py` reads (`seed_<s>/metrics.jsonl`). The baselines do
+  not vmap seeds: on XLA CPU that is slower than a loop (SPEC), and their env loops are per run.
+  Running again resumes: finished seeds return at once, an interrupted one continues.
+  """
+  import copy
+  from pathlib import Path
+  out = {}
+  for s in seeds:
+    c = copy.deepcopy(config)
+    with c.unlocked() if hasattr(c, "unlocked") else _nullcontext():
+      c.seed = int(s)
+    out[int(s)] = train(c, str(Path(workdir) / f"seed_{int(s)}"), progress)
+    if out[int(s)].get("stopped"):
+      break
+  return out
+
+
+class _nullcontext:
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    return False
