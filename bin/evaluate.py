@@ -33,6 +33,10 @@ flags.mark_flag_as_required("workdir")
 def _evaluate_baseline(algo: str) -> int:
   """Frame-stack baselines (config algo ppo_stack / sac_stack): no reconstruction video, same seeds and summary."""
   from lfa_jax import baselines
+  if _SEED_INDEX.value is not None:
+    print(f"error: --seed_index is for bin/ablate.py workdirs; bin/train_baselines.py puts each seed of {algo!r} "
+          f"in <workdir>/seed_<s>/: pass that folder as --workdir", file=sys.stderr)
+    return 2
   if _VIDEO.value:
     print(f"error: --video shows VAE reconstructions; algo {algo!r} has no VAE", file=sys.stderr)
     return 2
