@@ -87,12 +87,16 @@ def null_act_fn(obs_shape, action_space, key):
   return act_fn, {}, "null (random actions, no network)"
 
 
+NET_OVERRIDES = {}  # net.* fields set from the command line (--conv_impl, --compute_dtype)
+
+
 def real_act_fn(obs_shape, action_space, key):
   """lfa_jax.learner.make_act_fn with freshly initialised networks, if the learner is there."""
   from lfa_jax import config as config_lib
   from lfa_jax import learner
   from lfa_jax import networks as nets
   config = config_lib.default_config()
+  config.net.update(NET_OVERRIDES)
   params = nets.init(key, obs_shape, nets.ActionSpec.from_space(action_space), config)
   return learner.make_act_fn(), params, f"lfa_jax.learner.make_act_fn ({config.net.conv_impl}, {config.net.compute_dtype})"
 
@@ -182,7 +186,10 @@ def main(argv=None):
   parser.add_argument("--act", choices=["auto", "real", "standin"], default="auto")
   parser.add_argument("--no_pipelined", action="store_true", help="skip the pipelined measurement")
   parser.add_argument("--no_null", action="store_true", help="skip the null act_fn (actor overhead) runs")
+  parser.add_argument("--conv_impl", default=None, help="net.conv_impl of the real act_fn (default: the config's)")
+  parser.add_argument("--compute_dtype", default=None, help="net.compute_dtype of the real act_fn, e.g. bfloat16")
   args = parser.parse_args(argv)
+  NET_OVERRIDES.update({k: v for k, v in (("conv_impl", args.conv_impl), ("compute_dtype", args.compute_dtype)) if v})
   print("$ python " + " ".join(sys.argv))
   print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
   try:

@@ -50,7 +50,7 @@ def default_config() -> ml_collections.ConfigDict:
   # Hidden width of the predictor, actor, critic and Q MLPs.
   c.net.hidden = 256
   # Conv implementation: 'flax' (nn.Conv / nn.ConvTranspose), 'matmul' or 'gemm' (same function, fast on CPU).
-  c.net.conv_impl = "matmul"
+  c.net.conv_impl = "gemm"
   # Dtype of conv/matmul compute; params stay float32. 'float32' or 'bfloat16'.
   c.net.compute_dtype = "float32"
   # Add the optional state-action value head Q(x, a), regressed on the GAE returns.
@@ -193,7 +193,7 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
   if "variant" in config and config["variant"] not in VARIANTS:
     raise ValueError(f"unknown variant '{config['variant']}'; expected one of {VARIANTS}")
   net = config.get("net", {})
-  if net.get("conv_impl", "matmul") not in layers.IMPLS:
+  if net.get("conv_impl", "gemm") not in layers.IMPLS:
     raise ValueError(f"net.conv_impl must be one of {layers.IMPLS}, got {net['conv_impl']!r}")
   if net.get("compute_dtype", "float32") not in ("float32", "bfloat16"):
     raise ValueError(f"net.compute_dtype must be 'float32' or 'bfloat16', got {net['compute_dtype']!r}")
@@ -254,10 +254,15 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   * train.rep_every 100 -> 400: a quarter of the representation updates (500 over the
     run instead of 2,000); at 100 they would be ~85% of the wall clock.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
+  * net.compute_dtype float32 -> bfloat16 (params, optimiser state and losses stay float32):
+    the representation update at batch 256 goes from 2.03 s to 0.96 s and an acting call
+    at batch 8 from 3.8 to 1.9 ms (bin/bench_learner.py); the smoke config learns the toy
+    task as well in bf16 as in f32 (tests/test_train.py).
   """
   c.train.total_steps = 200_000
   c.train.pretrain_steps = 10_000
   c.train.pretrain_epochs = 3
   c.train.rep_every = 400
   c.train.policy_batch = 128
+  c.net.compute_dtype = "bfloat16"
   return c

@@ -75,7 +75,7 @@ class NetSpec:
   latent_dim: int = 32
   channels: tuple = (32, 64, 128, 256)
   hidden: int = 256
-  conv_impl: str = "matmul"
+  conv_impl: str = "gemm"
   compute_dtype: str = "float32"
   use_predictor: bool = True
   q_head: bool = False

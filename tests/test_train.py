@@ -39,9 +39,14 @@ def _train_returns(workdir):
 
 
 @pytest.mark.slow
-def test_smoke_config_learns_the_toy_task(tmp_path):
-  """Joint LFA must beat random (16 of 31.5) by a wide margin on a task a single frame cannot solve."""
+@pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
+def test_smoke_config_learns_the_toy_task(tmp_path, compute_dtype):
+  """Joint LFA must beat random (16 of 31.5) by a wide margin on a task a single frame cannot solve.
+
+  bfloat16 is what the cpu configs compute in: it must not cost the learning.
+  """
   c = load_config_file("smoke")
+  c.net.compute_dtype = compute_dtype
   summary = trainer.train(c, str(tmp_path / "joint"), progress=False)
   late = np.mean(_train_returns(tmp_path / "joint")[-12:])
   random_return = toy.random_return()
