@@ -11,7 +11,9 @@ leading seed axis [S, ...], inside one jit:
   compile), with one jitted unstack before and one stack after;
 * 'auto': 'loop' on the CPU backend, 'vmap' elsewhere. On XLA CPU a vmapped conv
   net lowers to batched / grouped convolutions, measured 3.3x slower than
-  sequential calls (issue 6); `bin/bench_seeds.py` measures all three.
+  sequential calls; `bin/bench_seeds.py` measures all three. On Take Cover, 5 seeds,
+  2 CPU cores: 386 s per 10k steps of every seed with vmap, 288 with map, 298 with
+  loop (map and loop are within this machine's noise; README).
 
 All three compute the same function of each seed's state and batch; seed s of a
 stacked state evolves as a single run of seed s does (tests/test_multiseed.py).
