@@ -534,12 +534,8 @@ class MultiSeedTrainer:
     out = []
     for i, r in enumerate(rollouts):
       m = {k: float(v[i]) for k, v in {**ppo_metrics, **rep_metrics}.items()}
-      m.update({"time/ppo_s": ppo_s, "time/rep_s": rep_s, "time/rep_updates": n_rep,
-                "time/env_s": float(r.timing.env_s), "time/act_s": float(r.timing.act_s),
-                "time/actor_wall_s": float(r.timing.wall_s),
-                "time/learner_wait_s": float(r.timing.learner_wait_s),
-                "time/actor_wait_s": float(r.timing.actor_wait_s),
-                "actor/restarts": int(r.timing.restarts)})
+      m.update({"time/ppo_s": ppo_s, "time/rep_s": rep_s, "time/rep_updates": n_rep},
+               **trainer.actor_timing_metrics(r.timing))
       out.append(m)
     return out
 

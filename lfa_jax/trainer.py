@@ -131,6 +131,13 @@ class _StopFlag:
       signal.signal(sig, old)
 
 
+def actor_timing_metrics(timing) -> dict:
+  """The metrics.jsonl entries of one rollout's actor timing (`actor.Rollout.timing`)."""
+  return {"time/env_s": float(timing.env_s), "time/act_s": float(timing.act_s),
+          "time/actor_wall_s": float(timing.wall_s), "time/learner_wait_s": float(timing.learner_wait_s),
+          "time/actor_wait_s": float(timing.actor_wait_s), "actor/restarts": int(timing.restarts)}
+
+
 def _policy_x(spec: nets.NetSpec, mu: np.ndarray, zhat: np.ndarray) -> np.ndarray:
   return np.concatenate([mu, zhat], axis=-1) if spec.use_predictor else mu
 
@@ -315,12 +322,8 @@ class Trainer:
       jax.block_until_ready(rep_metrics)
     rep_s = time.perf_counter() - tick
     out = {k: float(v) for k, v in {**ppo_metrics, **rep_metrics}.items()}
-    out.update({"time/ppo_s": ppo_s, "time/rep_s": rep_s, "time/rep_updates": n_rep,
-                "time/env_s": float(rollout.timing.env_s), "time/act_s": float(rollout.timing.act_s),
-                "time/actor_wall_s": float(rollout.timing.wall_s),
-                "time/learner_wait_s": float(rollout.timing.learner_wait_s),
-                "time/actor_wait_s": float(rollout.timing.actor_wait_s),
-                "actor/restarts": int(rollout.timing.restarts)})
+    out.update({"time/ppo_s": ppo_s, "time/rep_s": rep_s, "time/rep_updates": n_rep},
+               **actor_timing_metrics(rollout.timing))
     return out
 
   def _noise(self) -> jax.Array:
