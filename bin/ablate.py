@@ -1,13 +1,20 @@
 #!/usr/bin/env python
-"""The paper's ablations (Table 4): every variant, all seeds of a variant in one process.
+"""The paper's ablations (Table 4) and baselines (Table 5): every variant, all seeds of a variant in one process.
 
   python bin/ablate.py --config configs/takecover_cpu.py --variants joint,nodp,rnn_pred,fixedrep \\
       --seeds 0,42,123,456,789 --workdir runs/ablate
-  python bin/report.py runs/ablate
+  python bin/ablate.py --config configs/takecover_cpu.py --variants ppo_stack,sac_stack \\
+      --seeds 0,42,123,456,789 --workdir runs/ablate
+  python bin/report.py runs/ablate        # -> ablations.md (Table 4) and baselines.md (Table 5)
+
+A variant is one of LFA's (joint, nodp, rnn_pred, fixedrep) or a frame-stack baseline
+(ppo_stack, sac_stack): `--config` is always the LFA experiment, and a baseline runs on it
+through `lfa_jax.config.baseline_config` (same env, seeds, budget and evaluation, a 4-frame
+stack, no Stage 1), so every row of a table shares the overrides given here.
 
 Variants run one after another; the seeds of a variant train together (`lfa_jax.multiseed`),
 with the seed axis run as `--seed_exec` (default: the config's train.seed_exec, 'auto' = loop
-on CPU, vmap on a GPU). Each variant has its own workdir `<workdir>/<variant>/` with
+on CPU, vmap on a GPU); the baselines' seeds always run as a loop. Each variant has its own workdir `<workdir>/<variant>/` with
 `seed_<s>/metrics.jsonl` per seed and `summary.json` (its wall-clock). Running the same
 command again resumes: finished variants are skipped, an interrupted one continues from its
 latest checkpoint. Config overrides apply to every variant: `--config.train.total_steps=50000`.
@@ -21,6 +28,7 @@ from pathlib import Path
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from lfa_jax import baselines
 from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax import multiseed
@@ -46,15 +54,34 @@ def parse_variants(names) -> list[str]:
   if dupes:
     raise ValueError(f"variant(s) {dupes} given twice in --variants")
   for n in names:
-    multiseed.check_variant(n)
+    if n not in config_lib.BASELINES:
+      try:
+        multiseed.check_variant(n)
+      except ValueError as e:
+        raise ValueError(f"{e}, or a baseline {config_lib.BASELINES}") from None
   return names
 
 
 def variant_config(base, variant: str):
+  """The config of one row: an LFA variant of `base`, or a baseline on `base`'s experiment."""
+  if base.get("algo", "lfa") != "lfa":
+    raise ValueError(f"--config must be an LFA experiment (algo 'lfa'), got algo {base.algo!r}; baselines are "
+                     f"variants here: --variants ppo_stack,sac_stack with the LFA config they compare against")
+  if variant in config_lib.BASELINES:
+    return config_lib.baseline_config(base, variant)
   c = base.copy_and_resolve_references()
   with c.unlocked():
     c.variant = variant
   return config_lib.validate(c)
+
+
+def train_variant(config, variant: str, seeds, workdir: Path, progress: bool, seed_exec) -> dict:
+  if variant in config_lib.BASELINES:
+    if seed_exec not in (None, "auto", "loop"):
+      raise ValueError(f"--seed_exec {seed_exec}: the baselines run their seeds as a loop; pass --seed_exec loop "
+                       f"or auto, or run the baselines in a separate call")
+    return baselines.train_seeds(config, seeds, str(workdir), progress)
+  return multiseed.train(config, seeds, str(workdir), progress=progress, seed_exec=seed_exec)
 
 
 def _finished(workdir: Path, config) -> bool:
@@ -62,7 +89,8 @@ def _finished(workdir: Path, config) -> bool:
   if not path.exists():
     return False
   s = json.loads(path.read_text())
-  return s.get("stage") == "joint" and int(s.get("env_steps", 0)) >= int(config.train.total_steps)
+  # LFA's summary has a stage ("joint" once Stage 2 runs); a baseline's has none.
+  return s.get("stage", "joint") == "joint" and int(s.get("env_steps", 0)) >= int(config.train.total_steps)
 
 
 def main(argv):
@@ -83,8 +111,13 @@ def main(argv):
   record.update({"env_name": base.env_name, "seeds": seeds})
   record["variants"] = list(dict.fromkeys(record.get("variants", []) + variants))
   results = record.setdefault("results", {})
+  try:
+    configs = {v: variant_config(base, v) for v in variants}
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   for variant in variants:
-    config = variant_config(base, variant)
+    config = configs[variant]
     workdir = root / variant
     if _finished(workdir, config):
       print(f"{variant}: finished earlier ({workdir / multiseed.SUMMARY_FILE}); skipping")
@@ -93,8 +126,8 @@ def main(argv):
     print(f"{variant}: seeds {seeds} in {workdir}", flush=True)
     tick = time.perf_counter()
     try:
-      summary = multiseed.train(config, seeds, str(workdir), progress=_PROGRESS.value, seed_exec=_SEED_EXEC.value)
-    except ckpt_lib.CheckpointError as e:
+      summary = train_variant(config, variant, seeds, workdir, _PROGRESS.value, _SEED_EXEC.value)
+    except (ckpt_lib.CheckpointError, ValueError) as e:
       print(f"error: {variant}: {e}", file=sys.stderr)
       return 2
     summary["process_wall_s"] = time.perf_counter() - tick

@@ -12,6 +12,7 @@ config's evaluation seeds, which never overlap the training ones.
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 from absl import app, flags
@@ -33,16 +34,30 @@ flags.mark_flag_as_required("workdir")
 def _evaluate_baseline(algo: str) -> int:
   """Frame-stack baselines (config algo ppo_stack / sac_stack): no reconstruction video, same seeds and summary."""
   from lfa_jax import baselines
-  if _SEED_INDEX.value is not None:
-    print(f"error: --seed_index is for bin/ablate.py workdirs; bin/train_baselines.py puts each seed of {algo!r} "
-          f"in <workdir>/seed_<s>/: pass that folder as --workdir", file=sys.stderr)
+  workdir = _WORKDIR.value
+  if _SEED_INDEX.value is not None:  # a bin/ablate.py baseline folder: seed_<s>/ is a full workdir
+    seeds_file = Path(workdir) / baselines.SEEDS_FILE
+    if not seeds_file.exists():
+      print(f"error: --seed_index is for bin/ablate.py variant folders (with {baselines.SEEDS_FILE}); "
+            f"{workdir} is a single run: drop --seed_index", file=sys.stderr)
+      return 2
+    run_seeds = json.loads(seeds_file.read_text())["seeds"]
+    if not 0 <= _SEED_INDEX.value < len(run_seeds):
+      print(f"error: --seed_index {_SEED_INDEX.value} is out of range: {workdir} holds seeds {run_seeds} "
+            f"(indices 0..{len(run_seeds) - 1})", file=sys.stderr)
+      return 2
+    workdir = str(Path(workdir) / f"seed_{run_seeds[_SEED_INDEX.value]}")
+  elif (Path(workdir) / baselines.SEEDS_FILE).exists():
+    run_seeds = json.loads((Path(workdir) / baselines.SEEDS_FILE).read_text())["seeds"]
+    print(f"error: {workdir} is a bin/ablate.py folder of {algo!r} with seeds {run_seeds}: pass --seed_index i",
+          file=sys.stderr)
     return 2
   if _VIDEO.value:
     print(f"error: --video shows VAE reconstructions; algo {algo!r} has no VAE", file=sys.stderr)
     return 2
   seeds = [int(s) for s in _SEEDS.value] if _SEEDS.value else None
   try:
-    summary = baselines.evaluate(_WORKDIR.value, seeds, _EPISODES.value, _STEP.value, _MAX_STEPS.value)
+    summary = baselines.evaluate(workdir, seeds, _EPISODES.value, _STEP.value, _MAX_STEPS.value)
   except (export.CheckpointError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

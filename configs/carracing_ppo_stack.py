@@ -1,17 +1,13 @@
-"""ppo_stack baseline on carracing: PPO on 4 stacked frames, LFA's encoder CNN trained end to end, no VAE (SPEC).
+"""The ppo_stack baseline on carracing.py's experiment (SPEC; lfa_jax/baselines/ppo_stack.py).
 
-Everything else is carracing.py's (env options, reward scale, PPO hyperparameters, envs, seeds,
-evaluation, budget): only the algorithm and the input change.
+PPO on 4 stacked frames: LFA's encoder CNN with the stack as input channels, trained end to end
+by the PPO loss (SPEC's PPO hyperparameters), no VAE.
+Env, seeds, evaluation, reward scale and step budget are carracing.py's; `config.baseline_config`
+sets the algo, the 4-frame stack, and no Stage 1.
 """
 
-from lfa_jax.config import load_config_file
+from lfa_jax.config import baseline_config, load_config_file
 
 
 def get_config():
-  c = load_config_file("carracing")
-  c.algo = "ppo_stack"
-  c.env.frame_stack = 4
-  # No Stage 1 in the baselines: every step of train.total_steps is an RL step (zeroed so config.json says so).
-  c.train.pretrain_steps = 0
-  c.train.pretrain_epochs = 0
-  return c
+  return baseline_config(load_config_file("carracing"), "ppo_stack")

@@ -1,15 +1,11 @@
 """sac_stack on the toy env with the smoke config's small networks: for tests and demos."""
 
-from lfa_jax.config import load_config_file
+from lfa_jax.config import baseline_config, load_config_file
 
 
 def get_config():
-  c = load_config_file("smoke")
-  c.algo = "sac_stack"
-  c.env.frame_stack = 4
+  c = baseline_config(load_config_file("smoke"), "sac_stack")
   c.train.total_steps = 4_096
-  c.train.pretrain_steps = 0
-  c.train.pretrain_epochs = 0
   c.train.rollout_len = 32
   c.sac.batch = 64
   c.sac.learning_starts = 512

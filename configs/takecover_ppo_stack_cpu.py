@@ -1,14 +1,9 @@
-"""takecover_ppo_stack within a 2-core CPU budget: the same step budget as takecover_cpu.py, nothing else changed.
-
-* train.total_steps 1M -> 200k: LFA's CPU budget (lfa_jax.config.apply_cpu_budget), so the two compare
-  at the same number of environment steps. The PPO hyperparameters stay SPEC's; PPO through the CNN
-  on every minibatch makes this run slower per step than LFA's on CPU (bin/bench_table6.py measures it).
+"""The ppo_stack baseline on takecover_cpu.py's experiment: LFA's 2-core CPU budget, so the two compare at the
+same step budget and arithmetic (200k steps, bfloat16 compute — see `lfa_jax.config.apply_cpu_budget`).
 """
 
-from lfa_jax.config import load_config_file
+from lfa_jax.config import baseline_config, load_config_file
 
 
 def get_config():
-  c = load_config_file("takecover_ppo_stack")
-  c.train.total_steps = 200_000
-  return c
+  return baseline_config(load_config_file("takecover_cpu"), "ppo_stack")

@@ -1,19 +1,10 @@
-"""takecover_sac_stack within a 2-core CPU budget. Changed values, and why:
-
-* train.total_steps 1M -> 200k: LFA's CPU budget (lfa_jax.config.apply_cpu_budget), same step budget.
-* sac.update_every 1 -> 8: one SAC update (encoder forward + backward at the batch below, plus two
-  forward passes over the next stacks) costs on the order of a second on 2 cores (SPEC: encoder
-  forward + backward ~400 ms at batch 64), so 200k updates would take days; 25k updates fit a day.
-* sac.batch 256 -> 128: halves the cost of each of those updates.
-Everything else (replay 100k, tau, temperature, optimiser, learning_starts) stays.
+"""The sac_stack baseline on takecover_cpu.py's experiment: LFA's 2-core CPU budget, so the two compare at the
+same step budget and arithmetic (200k steps, bfloat16 compute; one SAC update per 8 transitions at batch
+128 — see `lfa_jax.config.apply_cpu_budget`).
 """
 
-from lfa_jax.config import load_config_file
+from lfa_jax.config import baseline_config, load_config_file
 
 
 def get_config():
-  c = load_config_file("takecover_sac_stack")
-  c.train.total_steps = 200_000
-  c.sac.update_every = 8
-  c.sac.batch = 128
-  return c
+  return baseline_config(load_config_file("takecover_cpu"), "sac_stack")

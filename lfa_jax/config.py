@@ -16,6 +16,7 @@ from lfa_jax import layers
 VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
 SEED_EXECS = ("auto", "vmap", "map", "loop")
 ALGOS = ("lfa", "ppo_stack", "sac_stack")
+BASELINES = ALGOS[1:]
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -258,6 +259,10 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     the representation update at batch 256 goes from 2.03 s to 0.96 s and an acting call
     at batch 8 from 3.8 to 1.9 ms (bin/bench_learner.py); the smoke config learns the toy
     task as well in bf16 as in f32 (tests/test_train.py).
+  * sac.update_every 1 -> 8 and sac.batch 256 -> 128 (the sac_stack baseline's, through
+    `baseline_config`): one SAC update (encoder forward + backward, plus two forward passes
+    over the next stacks) costs a large fraction of a second here, so one per env step over
+    200k steps would take days; 25k updates at half the batch fit a day.
   """
   c.train.total_steps = 200_000
   c.train.pretrain_steps = 10_000
@@ -265,4 +270,27 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   c.train.rep_every = 400
   c.train.policy_batch = 128
   c.net.compute_dtype = "bfloat16"
+  # Read by the sac_stack baseline only (`baseline_config`), so its cpu configs follow from LFA's.
+  c.sac.update_every = 8
+  c.sac.batch = 128
   return c
+
+
+def baseline_config(c: ml_collections.ConfigDict, algo: str, frame_stack: int = 4) -> ml_collections.ConfigDict:
+  """The frame-stack baseline `algo` on the experiment of LFA config `c` (a copy; `c` is unchanged).
+
+  Same env, seeds, step budget, evaluation, optimiser and PPO/SAC fields; the baseline sets
+  `algo`, stacks `frame_stack` frames as input channels (SPEC: 4) and has no Stage 1: every
+  step of train.total_steps is an RL step (pretraining zeroed, so config.json says so).
+  The LFA-only fields it carries (VAE, predictor, rep_every, ...) are unused.
+  """
+  if algo not in BASELINES:
+    raise ValueError(f"{algo!r} is not a frame-stack baseline; expected one of {BASELINES}")
+  c = c.copy_and_resolve_references()
+  with c.unlocked():
+    c.algo = algo
+    c.variant = "joint"
+    c.env.frame_stack = frame_stack
+    c.train.pretrain_steps = 0
+    c.train.pretrain_epochs = 0
+  return validate(c)

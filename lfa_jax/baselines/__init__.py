@@ -12,7 +12,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-BASELINES = ("ppo_stack", "sac_stack")
+from lfa_jax.config import BASELINES
 
 
 def module(algo: str):
@@ -53,29 +53,61 @@ def evaluate(workdir, seeds: Optional[Sequence[int]] = None, episodes: int = 10,
           "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
 
 
+SEEDS_FILE = "seeds.json"
+SUMMARY_FILE = "summary.json"
+
+
 def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True) -> dict:
   """Trains `config` once per seed, one after another, into `<workdir>/seed_<s>/` (each a full workdir).
 
-  That is the per-seed layout `bin/report.py` reads (`seed_<s>/metrics.jsonl`). The baselines do
-  not vmap seeds: on XLA CPU that is slower than a loop (SPEC), and their env loops are per run.
-  Running again resumes: finished seeds return at once, an interrupted one continues.
+  `workdir` gets the layout of a `bin/ablate.py` variant folder, which `bin/report.py` reads:
+  config.json, seeds.json, summary.json (per-seed env steps, evaluations and wall-clock) and
+  `seed_<s>/metrics.jsonl`. The seeds run as a loop: the baselines have no vmapped seed axis
+  (on XLA CPU a vmapped one is slower than a loop for LFA, bin/bench_seeds.py). Running again
+  resumes: finished seeds return at once, an interrupted one continues from its checkpoint.
+  Returns the folder summary, with "stopped" set when a signal stopped a seed.
   """
-  import copy
+  import json
   from pathlib import Path
-  out = {}
+
+  import jax
+
+  from lfa_jax import checkpoint as ckpt_lib
+  from lfa_jax import config as config_lib
+
+  if config.algo not in BASELINES:
+    raise ValueError(f"config algo is {config.algo!r}; train_seeds trains the baselines {BASELINES}")
+  seeds = [int(s) for s in seeds]
+  root = Path(workdir)
+  ckpt_lib.write_config(root, config)  # refuses a folder of another algo or config
+  seeds_path = root / SEEDS_FILE
+  if seeds_path.exists() and json.loads(seeds_path.read_text())["seeds"] != seeds:
+    raise ckpt_lib.CheckpointError(f"{root} holds seeds {json.loads(seeds_path.read_text())['seeds']}, not {seeds}; "
+                                   f"pass the same --seeds to resume, or use a new --workdir")
+  _write_json(seeds_path, {"seeds": seeds})
+  runs, stopped = {}, False
   for s in seeds:
-    c = copy.deepcopy(config)
-    with c.unlocked() if hasattr(c, "unlocked") else _nullcontext():
-      c.seed = int(s)
-    out[int(s)] = train(c, str(Path(workdir) / f"seed_{int(s)}"), progress)
-    if out[int(s)].get("stopped"):
+    c = config.copy_and_resolve_references()
+    with c.unlocked():
+      c.seed = s
+    runs[s] = train(config_lib.validate(c), str(root / f"seed_{s}"), progress)
+    stopped = bool(runs[s].get("stopped"))
+    if stopped:
       break
-  return out
+  summary = {"algo": config.algo, "variant": config.algo, "env_name": config.env_name, "seeds": seeds,
+             "seed_exec": "loop", "backend": jax.default_backend(), "total_steps": int(config.train.total_steps),
+             "env_steps": min((int(runs[s]["env_steps"]) for s in seeds if s in runs), default=0)
+             if len(runs) == len(seeds) else 0,
+             "wall_s": sum(float(r["wall_s"]) for r in runs.values()),
+             "last_eval": {str(s): r["last_eval"] for s, r in runs.items()},
+             "best_eval": {str(s): r["best_eval"] for s, r in runs.items()}}
+  _write_json(root / SUMMARY_FILE, summary)
+  return dict(summary, stopped=stopped)
 
 
-class _nullcontext:
-  def __enter__(self):
-    return self
-
-  def __exit__(self, *exc):
-    return False
+def _write_json(path, obj) -> None:
+  import json
+  import os
+  tmp = path.with_suffix(path.suffix + ".tmp")
+  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+  os.replace(tmp, path)
