@@ -75,11 +75,15 @@ def variant_config(base, variant: str):
   return config_lib.validate(c)
 
 
+def check_seed_exec(variants, seed_exec) -> None:
+  baseline = [v for v in variants if v in config_lib.BASELINES]
+  if baseline and seed_exec not in (None, "auto", "loop"):
+    raise ValueError(f"--seed_exec {seed_exec}: the baselines {baseline} run their seeds as a loop; pass "
+                     f"--seed_exec loop or auto, or run the baselines in a separate call")
+
+
 def train_variant(config, variant: str, seeds, workdir: Path, progress: bool, seed_exec) -> dict:
   if variant in config_lib.BASELINES:
-    if seed_exec not in (None, "auto", "loop"):
-      raise ValueError(f"--seed_exec {seed_exec}: the baselines run their seeds as a loop; pass --seed_exec loop "
-                       f"or auto, or run the baselines in a separate call")
     return baselines.train_seeds(config, seeds, str(workdir), progress)
   return multiseed.train(config, seeds, str(workdir), progress=progress, seed_exec=seed_exec)
 
@@ -113,6 +117,7 @@ def main(argv):
   results = record.setdefault("results", {})
   try:
     configs = {v: variant_config(base, v) for v in variants}
+    check_seed_exec(variants, _SEED_EXEC.value)
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

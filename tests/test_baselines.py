@@ -437,13 +437,45 @@ def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack(t
   assert not all(np.array_equal(ro.obs[5][..., j], ro.obs[5][..., 0]) for j in range(1, K))
 
 
-def test_train_seeds_writes_one_workdir_per_seed(tmp_path):
+def test_train_seeds_writes_a_variant_folder_that_resumes(tmp_path):
   from lfa_jax import baselines
   c = _tiny("smoke_sac_stack", **{"train.total_steps": 256, "eval.every": 256, "eval.episodes": 1})
   out = baselines.train_seeds(c, [0, 42], tmp_path, progress=False)
-  assert sorted(out) == [0, 42] and all(v["env_steps"] == 256 for v in out.values())
+  assert out["env_steps"] == 256 and out["seeds"] == [0, 42] and not out["stopped"]
+  assert sorted(out["last_eval"]) == ["0", "42"] and out["seed_exec"] == "loop"
   for s in (0, 42):
     saved = json.loads((tmp_path / f"seed_{s}" / "config.json").read_text())
     assert saved["seed"] == s and saved["algo"] == "sac_stack"
     assert any("eval/return_mean" in r for r in metrics.read_metrics(tmp_path / f"seed_{s}"))
+  # The folder layout bin/report.py reads, as for an LFA variant.
+  assert json.loads((tmp_path / "seeds.json").read_text()) == {"seeds": [0, 42]}
+  assert json.loads((tmp_path / "summary.json").read_text())["total_steps"] == 256
+  assert json.loads((tmp_path / "config.json").read_text())["algo"] == "sac_stack"
   assert c.seed == 0  # the caller's config is not mutated
+  # Running again resumes: finished seeds train no further.
+  again = baselines.train_seeds(c, [0, 42], tmp_path, progress=False)
+  assert again["env_steps"] == 256 and again["last_eval"] == out["last_eval"]
+  with pytest.raises(ckpt_lib.CheckpointError, match="holds seeds"):
+    baselines.train_seeds(c, [0, 7], tmp_path, progress=False)
+  with pytest.raises(ValueError, match="trains the baselines"):
+    baselines.train_seeds(_tiny("smoke"), [0], tmp_path / "lfa", progress=False)
+
+
+@pytest.mark.parametrize("algo", ["ppo_stack", "sac_stack"])
+def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
+  lfa = config_lib.load_config_file("takecover_cpu")
+  c = config_lib.baseline_config(lfa, algo)
+  assert (c.algo, c.env.frame_stack, c.train.pretrain_steps, c.train.pretrain_epochs) == (algo, 4, 0, 0)
+  for key in ("env_name", "seed"):
+    assert c[key] == lfa[key]
+  for group in ("eval", "optim", "sac"):
+    assert c[group].to_dict() == lfa[group].to_dict()
+  assert c.train.total_steps == lfa.train.total_steps and c.net.compute_dtype == "bfloat16"
+  assert (lfa.algo, lfa.env.frame_stack) == ("lfa", 1)  # a copy: the LFA config is unchanged
+  # The config files are this function of the LFA ones.
+  for env in ("takecover", "carracing"):
+    for suffix in ("", "_cpu"):
+      assert (config_lib.load_config_file(f"{env}_{algo}{suffix}").to_dict()
+              == config_lib.baseline_config(config_lib.load_config_file(f"{env}{suffix}"), algo).to_dict())
+  with pytest.raises(ValueError, match="not a frame-stack baseline"):
+    config_lib.baseline_config(lfa, "dreamer")

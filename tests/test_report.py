@@ -99,14 +99,14 @@ def test_mean_band():
   np.testing.assert_allclose(half, 12.706204736174707 * math.sqrt(2.0) / math.sqrt(2))  # t_0.975(1) * sd / sqrt(n)
 
 
-def _fake_ablation(root: Path, finals: dict, total=2000, missing=()):
+def _fake_ablation(root: Path, finals: dict, total=2000, missing=(), env="takecover"):
   """An ablate.py folder: per variant seeds.json, summary.json, config.json, seed_<s>/metrics.jsonl."""
   for variant, values in finals.items():
     wd = root / variant
     seeds = list(values)
     wd.mkdir(parents=True)
     (wd / "seeds.json").write_text(json.dumps({"seeds": seeds}))
-    (wd / "config.json").write_text(json.dumps({"env_name": "takecover", "variant": variant,
+    (wd / "config.json").write_text(json.dumps({"env_name": env, "variant": variant,
                                                 "train": {"total_steps": total}, "eval": {"episodes": 10}}))
     (wd / "summary.json").write_text(json.dumps({"wall_s": 7200.0, "total_steps": total, "seeds": seeds,
                                                  "seed_exec": "loop", "backend": "cpu"}))
@@ -161,3 +161,44 @@ def test_report_names_missing_seeds_instead_of_averaging(tmp_path, capsys):
   assert "(n=4 of 5)" in md
   rows = {r["variant"]: r for r in csv.DictReader(open(out / "ablations.csv"))}
   assert rows["nodp"]["pairs"] == "3"  # only seeds both variants finished are paired
+
+
+def test_report_writes_table5_beside_table4_with_its_own_bonferroni(tmp_path):
+  C = A - np.array([300.0, 250.0, 320.0, 280.0, 310.0])
+  finals = {"joint": dict(zip(SEEDS, A)), "nodp": dict(zip(SEEDS, B)),
+            "ppo_stack": dict(zip(SEEDS, C)), "sac_stack": dict(zip(SEEDS, B + 5.0))}
+  _fake_ablation(tmp_path / "ablate", finals)
+  out = tmp_path / "out"
+  assert _report().main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "500"]) == 0
+  t4 = {r["variant"]: r for r in csv.DictReader(open(out / "ablations.csv"))}
+  t5 = {r["variant"]: r for r in csv.DictReader(open(out / "baselines.csv"))}
+  assert list(t4) == ["nodp", "joint"] and list(t5) == ["joint", "ppo_stack", "sac_stack"]  # paper orders
+  t = stats.paired_test(C, A)
+  assert float(t5["ppo_stack"]["t"]) == pytest.approx(t.t)
+  assert float(t5["ppo_stack"]["p_bonferroni"]) == pytest.approx(min(1.0, 2 * t.p))  # 2 baselines compared
+  assert float(t4["nodp"]["p_bonferroni"]) == pytest.approx(stats.paired_test(B, A).p)  # 1 variant compared
+  md = (out / "baselines.md").read_text()
+  assert "(paper Table 5)" in md and "| Method | Take Cover | Time (h) |" in md
+  assert f"| PPO (4-frame stack) | {C.mean():.1f} ± {C.std(ddof=1):.1f} | 2.00 |" in md
+  assert "NoDP" not in md and "PPO" not in (out / "ablations.md").read_text()
+  assert (out / "baselines.png").stat().st_size > 0
+
+
+def test_report_puts_one_column_per_environment(tmp_path):
+  _fake_ablation(tmp_path / "tc", {"joint": dict(zip(SEEDS, A)), "ppo_stack": dict(zip(SEEDS, B))})
+  _fake_ablation(tmp_path / "cr", {"joint": dict(zip(SEEDS, B)), "ppo_stack": dict(zip(SEEDS, A))},
+                 env="carracing")
+  report = _report()
+  args = [str(tmp_path / "tc"), str(tmp_path / "cr"), "--reps", "100"]
+  assert report.main(args) == 2  # several environments need --out
+  assert report.main(args + ["--out", str(tmp_path / "out")]) == 0
+  md = (tmp_path / "out" / "baselines.md").read_text()
+  assert "| Method | Take Cover | CarRacing | Time (h) |" in md
+  assert (f"| PPO (4-frame stack) | {B.mean():.1f} ± {B.std(ddof=1):.1f} | {A.mean():.1f} ± {A.std(ddof=1):.1f} "
+          f"| 4.00 |") in md
+  assert "### Take Cover" in md and "### CarRacing" in md
+  rows = list(csv.DictReader(open(tmp_path / "out" / "baselines.csv")))
+  assert [(r["env"], r["variant"]) for r in rows] == [("takecover", "joint"), ("takecover", "ppo_stack"),
+                                                      ("carracing", "joint"), ("carracing", "ppo_stack")]
+  assert not (tmp_path / "out" / "ablations.md").exists()  # no LFA variant besides joint
+  assert report.main([str(tmp_path / "tc"), str(tmp_path / "tc"), "--out", str(tmp_path / "o2")]) == 2

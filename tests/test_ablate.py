@@ -1,0 +1,58 @@
+"""bin/ablate.py: baselines as variants of the LFA experiment, and its errors on bad input (run as a script)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--config.train.total_steps=512", "--config.eval.every=512", "--config.eval.episodes=2",
+        "--config.log.checkpoint_every=512"]
+
+
+def _ablate(*args, cwd=ROOT):
+  cmd = [sys.executable, str(ROOT / "bin" / "ablate.py"), "--noprogress", *args]
+  return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--variants", "joint,dreamer"], "unknown variant 'dreamer'; expected one of"),
+    (["--variants", "ppo_stack,ppo_stack"], "given twice"),
+    (["--variants", "joint,ppo_stack", "--seed_exec", "vmap"], "run their seeds as a loop"),
+])
+def test_bad_variants_fail_before_anything_trains(tmp_path, args, message):
+  r = _ablate("--config", str(ROOT / "configs" / "smoke.py"), "--workdir", str(tmp_path / "w"), *args)
+  assert r.returncode == 2, r.stderr[-2000:]
+  assert message in r.stderr
+  assert not list((tmp_path / "w").glob("*/seed_*"))
+
+
+def test_a_baseline_config_as_the_experiment_is_refused(tmp_path):
+  r = _ablate("--config", str(ROOT / "configs" / "smoke_ppo_stack.py"), "--workdir", str(tmp_path),
+              "--variants", "ppo_stack")
+  assert r.returncode == 2 and "--config must be an LFA experiment" in r.stderr
+
+
+@pytest.mark.slow
+def test_a_baseline_variant_trains_resumes_and_reports(tmp_path):
+  args = ["--config", str(ROOT / "configs" / "smoke.py"), "--workdir", str(tmp_path / "ablate"),
+          "--variants", "ppo_stack", "--seeds", "0,1", *TINY]
+  r = _ablate(*args)
+  assert r.returncode == 0, r.stderr[-3000:]
+  folder = tmp_path / "ablate" / "ppo_stack"
+  saved = json.loads((folder / "config.json").read_text())
+  assert (saved["algo"], saved["env"]["frame_stack"], saved["train"]["pretrain_steps"]) == ("ppo_stack", 4, 0)
+  assert saved["train"]["total_steps"] == 512  # the overrides reach the baseline
+  for s in (0, 1):
+    assert json.loads((folder / f"seed_{s}" / "config.json").read_text())["seed"] == s
+  assert json.loads((tmp_path / "ablate" / "ablate.json").read_text())["variants"] == ["ppo_stack"]
+  again = _ablate(*args)
+  assert again.returncode == 0 and "ppo_stack: finished earlier" in again.stdout
+  # bin/report.py reads the folder: a baseline row without joint has no test, but a table.
+  rep = subprocess.run([sys.executable, str(ROOT / "bin" / "report.py"), str(tmp_path / "ablate"), "--out",
+                        str(tmp_path / "out"), "--reps", "100"], capture_output=True, text=True, timeout=300)
+  assert rep.returncode == 0, rep.stderr
+  md = (tmp_path / "out" / "baselines.md").read_text()
+  assert "| PPO (4-frame stack) |" in md and "no tests against it" in md
