@@ -14,7 +14,8 @@ stack, no Stage 1), so every row of a table shares the overrides given here.
 
 Variants run one after another; the seeds of a variant train together (`lfa_jax.multiseed`),
 with the seed axis run as `--seed_exec` (default: the config's train.seed_exec, 'auto' = loop
-on CPU, vmap on a GPU); the baselines' seeds always run as a loop. Each variant has its own workdir `<workdir>/<variant>/` with
+on CPU, vmap on a GPU; with vmap or map a baseline's seeds step in lockstep and share one update over the seed axis, see
+`lfa_jax.baselines.train_seeds`). Each variant has its own workdir `<workdir>/<variant>/` with
 `seed_<s>/metrics.jsonl` per seed and `summary.json` (its wall-clock). Running the same
 command again resumes: finished variants are skipped, an interrupted one continues from its
 latest checkpoint. Config overrides apply to every variant: `--config.train.total_steps=50000`.
@@ -75,16 +76,9 @@ def variant_config(base, variant: str):
   return config_lib.validate(c)
 
 
-def check_seed_exec(variants, seed_exec) -> None:
-  baseline = [v for v in variants if v in config_lib.BASELINES]
-  if baseline and seed_exec not in (None, "auto", "loop"):
-    raise ValueError(f"--seed_exec {seed_exec}: the baselines {baseline} run their seeds as a loop; pass "
-                     f"--seed_exec loop or auto, or run the baselines in a separate call")
-
-
 def train_variant(config, variant: str, seeds, workdir: Path, progress: bool, seed_exec) -> dict:
   if variant in config_lib.BASELINES:
-    return baselines.train_seeds(config, seeds, str(workdir), progress)
+    return baselines.train_seeds(config, seeds, str(workdir), progress, seed_exec=seed_exec)
   return multiseed.train(config, seeds, str(workdir), progress=progress, seed_exec=seed_exec)
 
 
@@ -117,7 +111,6 @@ def main(argv):
   results = record.setdefault("results", {})
   try:
     configs = {v: variant_config(base, v) for v in variants}
-    check_seed_exec(variants, _SEED_EXEC.value)
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -20,7 +20,7 @@ def _ablate(*args, cwd=ROOT):
 @pytest.mark.parametrize("args, message", [
     (["--variants", "joint,dreamer"], "unknown variant 'dreamer'; expected one of"),
     (["--variants", "ppo_stack,ppo_stack"], "given twice"),
-    (["--variants", "joint,ppo_stack", "--seed_exec", "vmap"], "run their seeds as a loop"),
+    (["--variants", "ppo_stack", "--seeds", "0,42,0"], "duplicate seed(s) [0]"),
 ])
 def test_bad_variants_fail_before_anything_trains(tmp_path, args, message):
   r = _ablate("--config", str(ROOT / "configs" / "smoke.py"), "--workdir", str(tmp_path / "w"), *args)

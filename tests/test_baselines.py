@@ -479,3 +479,75 @@ def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
               == config_lib.baseline_config(config_lib.load_config_file(f"{env}{suffix}"), algo).to_dict())
   with pytest.raises(ValueError, match="not a frame-stack baseline"):
     config_lib.baseline_config(lfa, "dreamer")
+
+
+# ----------------------------------------------------------------------------- seeds in lockstep
+
+LOCKSTEP_SEEDS = (0, 42)
+UNTIMED = ("time/", "wall_s", "steps_per_s")
+
+
+def _lockstep_config(algo, seed=42):
+  over = {"ppo_stack": {"train.total_steps": 512, "train.rollout_len": 32, "train.ppo_epochs": 2},
+          "sac_stack": {"train.total_steps": 256, "train.rollout_len": 8, "sac.learning_starts": 128,
+                        "sac.update_every": 16, "sac.batch": 16}}[algo]
+  c = _tiny(f"smoke_{algo}", **{"eval.every": 256, "eval.episodes": 1, "net.channels": (8, 16), "net.hidden": 32,
+                                **over})
+  c.seed = seed
+  return c
+
+
+def _leaves(tree):
+  return jax.tree_util.tree_leaves(jax.device_get(tree))
+
+
+@pytest.mark.parametrize("algo", ["ppo_stack", "sac_stack"])
+def test_a_seed_trained_in_lockstep_equals_it_alone(tmp_path, algo):
+  """A vmapped seed axis gives each seed the run it has alone, up to float rounding (lax.map: the next test)."""
+  from lfa_jax import baselines
+  mod = baselines.module(algo)
+  baselines.train(_lockstep_config(algo), str(tmp_path / "alone"), progress=False)
+  _, want_params, _ = mod.load(tmp_path / "alone")
+  want_metrics = [{k: v for k, v in r.items() if not k.startswith(UNTIMED)}
+                  for r in metrics.read_metrics(tmp_path / "alone")]
+  for seed_exec in ("vmap",):
+    folder = tmp_path / seed_exec
+    out = baselines.train_seeds(_lockstep_config(algo, seed=0), LOCKSTEP_SEEDS, folder, progress=False,
+                                seed_exec=seed_exec)
+    assert out["seed_exec"] == seed_exec and out["env_steps"] == _lockstep_config(algo).train.total_steps
+    _, got_params, _ = mod.load(folder / "seed_42")
+    for a, b in zip(_leaves(got_params), _leaves(want_params), strict=True):
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=f"{algo} {seed_exec}")
+    got_metrics = [{k: v for k, v in r.items() if not k.startswith(UNTIMED)}
+                   for r in metrics.read_metrics(folder / "seed_42")]
+    assert [sorted(r) for r in got_metrics] == [sorted(r) for r in want_metrics]
+    for g, w in zip(got_metrics, want_metrics):
+      for k in w:
+        np.testing.assert_allclose(g[k], w[k], rtol=1e-4, atol=1e-5, err_msg=f"{algo} {seed_exec} {k}")
+    # Seed 0 is another run, not a copy of seed 42.
+    _, other, _ = mod.load(folder / "seed_0")
+    assert not all(np.array_equal(a, b) for a, b in zip(_leaves(other.encoder), _leaves(got_params.encoder)))
+  # A lockstep folder resumes with a loop, and a finished seed trains no further.
+  again = baselines.train_seeds(_lockstep_config(algo, seed=0), LOCKSTEP_SEEDS, tmp_path / "vmap", progress=False,
+                                seed_exec="loop")
+  assert again["env_steps"] == out["env_steps"] and again["seed_exec"] == "loop"
+
+
+def test_a_lockstep_update_matches_per_seed_updates():
+  """One sac_stack update vmapped and lax.mapped over two states equals each state's own update."""
+  from lfa_jax.baselines import common
+  rng = np.random.default_rng(0)
+  c, s0 = _sac_state("discrete")
+  s1 = s0.replace(key=jax.random.PRNGKey(7))  # another seed's learner key
+  b0, b1 = _transitions(rng, "discrete"), _transitions(rng, "discrete")
+  single = sac_stack.make_update(c)
+  want = [single(jax.tree_util.tree_map(jnp.copy, s), b) for s, b in ((s0, b0), (s1, b1))]
+  for axis in ("vmap", "map"):
+    states, metrics_ = sac_stack.make_update(c, axis)(common.stack_trees([s0, s1]), common.stack_trees([b0, b1], np))
+    chex.assert_tree_shape_prefix(states.params.encoder, (2,))
+    for i in range(2):
+      for a, b in zip(_leaves(common.index_tree(states, i)), _leaves(want[i][0]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=f"{axis} seed {i}")
+      np.testing.assert_allclose(metrics_["sac/critic_loss"][i], want[i][1]["sac/critic_loss"], rtol=1e-4)
+  with pytest.raises(ValueError, match="seed_axis"):
+    sac_stack.make_update(c, "pmap")

@@ -57,15 +57,22 @@ SEEDS_FILE = "seeds.json"
 SUMMARY_FILE = "summary.json"
 
 
-def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True) -> dict:
-  """Trains `config` once per seed, one after another, into `<workdir>/seed_<s>/` (each a full workdir).
+def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True, seed_exec: Optional[str] = None) -> dict:
+  """Trains `config` once per seed into `<workdir>/seed_<s>/` (each a full workdir of one run).
 
   `workdir` gets the layout of a `bin/ablate.py` variant folder, which `bin/report.py` reads:
   config.json, seeds.json, summary.json (per-seed env steps, evaluations and wall-clock) and
-  `seed_<s>/metrics.jsonl`. The seeds run as a loop: the baselines have no vmapped seed axis
-  (on XLA CPU a vmapped one is slower than a loop for LFA, bin/bench_seeds.py). Running again
-  resumes: finished seeds return at once, an interrupted one continues from its checkpoint.
-  Returns the folder summary, with "stopped" set when a signal stopped a seed.
+  `seed_<s>/metrics.jsonl`. `seed_exec` (default: the config's train.seed_exec; 'auto' is
+  'loop' on CPU, 'vmap' on an accelerator, as for LFA, bin/bench_seeds.py):
+
+  * 'loop': the seeds train one after another, each as `train` would alone;
+  * 'vmap' / 'map': the seeds train side by side (`common.run_lockstep`), each with its own
+    envs, replay and checkpoints, and one update, vmapped or `lax.map`ped over the seed
+    axis, serves all of them whenever they each have a batch.
+
+  Running again resumes: finished seeds return at once, an interrupted one continues from its
+  checkpoint (with any seed_exec). Returns the folder summary, with "stopped" set when a
+  signal stopped the run.
   """
   import json
   from pathlib import Path
@@ -74,10 +81,13 @@ def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True) ->
 
   from lfa_jax import checkpoint as ckpt_lib
   from lfa_jax import config as config_lib
+  from lfa_jax import multiseed
+  from lfa_jax.baselines import common
 
   if config.algo not in BASELINES:
     raise ValueError(f"config algo is {config.algo!r}; train_seeds trains the baselines {BASELINES}")
-  seeds = [int(s) for s in seeds]
+  seed_exec = multiseed.resolve_seed_exec(seed_exec or config.train.seed_exec)
+  seeds = multiseed.check_seeds(seeds)
   root = Path(workdir)
   ckpt_lib.write_config(root, config)  # refuses a folder of another algo or config
   seeds_path = root / SEEDS_FILE
@@ -85,20 +95,39 @@ def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True) ->
     raise ckpt_lib.CheckpointError(f"{root} holds seeds {json.loads(seeds_path.read_text())['seeds']}, not {seeds}; "
                                    f"pass the same --seeds to resume, or use a new --workdir")
   _write_json(seeds_path, {"seeds": seeds})
-  runs, stopped = {}, False
-  for s in seeds:
+
+  def seed_config(s):
     c = config.copy_and_resolve_references()
     with c.unlocked():
       c.seed = s
-    runs[s] = train(config_lib.validate(c), str(root / f"seed_{s}"), progress)
-    stopped = bool(runs[s].get("stopped"))
-    if stopped:
-      break
+    return config_lib.validate(c)
+
+  runs, stopped = {}, False
+  if seed_exec == "loop":
+    for s in seeds:
+      runs[s] = train(seed_config(s), str(root / f"seed_{s}"), progress)
+      stopped = bool(runs[s].get("stopped"))
+      if stopped:
+        break
+  else:
+    mod = module(config.algo)
+    trainers = []
+    try:
+      for s in seeds:
+        trainers.append(mod.Trainer(seed_config(s), str(root / f"seed_{s}"), progress=False))
+    except BaseException:
+      for t in trainers:
+        t.close()
+      raise
+    for s, out in zip(seeds, common.run_lockstep(trainers, mod.make_update(config, seed_exec), progress)):
+      runs[s] = out
+    stopped = any(r["stopped"] for r in runs.values())
   summary = {"algo": config.algo, "variant": config.algo, "env_name": config.env_name, "seeds": seeds,
-             "seed_exec": "loop", "backend": jax.default_backend(), "total_steps": int(config.train.total_steps),
+             "seed_exec": seed_exec, "backend": jax.default_backend(), "total_steps": int(config.train.total_steps),
              "env_steps": min((int(runs[s]["env_steps"]) for s in seeds if s in runs), default=0)
              if len(runs) == len(seeds) else 0,
-             "wall_s": sum(float(r["wall_s"]) for r in runs.values()),
+             "wall_s": (sum(float(r["wall_s"]) for r in runs.values()) if seed_exec == "loop"
+                        else max(float(r["wall_s"]) for r in runs.values())),
              "last_eval": {str(s): r["last_eval"] for s, r in runs.items()},
              "best_eval": {str(s): r["best_eval"] for s, r in runs.items()}}
   _write_json(root / SUMMARY_FILE, summary)

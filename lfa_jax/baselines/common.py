@@ -10,7 +10,8 @@ wide as LFA's x_t = [mu_t, zhat_t].
 (`trainer.train_env_seed`), a `FrameStacker`, evaluation on LFA's evaluation
 seeds every `eval.every` steps, orbax checkpoints every `log.checkpoint_every`
 steps and on SIGINT / SIGTERM, `metrics.jsonl`. A subclass implements
-`build_state`, `iteration` and `act_deterministic`.
+`build_state`, `iteration` (a generator that yields the batches it learns from, so one
+update can serve the seeds of several runs: `run_lockstep`) and `act_deterministic`.
 """
 
 from __future__ import annotations
@@ -57,6 +58,17 @@ def features(encoder: nets.Encoder, enc_params, obs: jax.Array) -> jax.Array:
   x = obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs.astype(jnp.float32)
   mu, logvar = encoder.apply({"params": enc_params}, x)
   return jnp.concatenate([mu, logvar], axis=-1)
+
+
+def over_seeds(update, seed_axis: Optional[str]):
+  """`update(state, batch)` itself (None), or over a leading seed axis of both: 'vmap' or 'map' (`lax.map`)."""
+  if seed_axis is None:
+    return update
+  if seed_axis == "vmap":
+    return jax.vmap(update)
+  if seed_axis == "map":
+    return lambda states, batches: jax.lax.map(lambda sb: update(*sb), (states, batches))
+  raise ValueError(f"seed_axis must be None, 'vmap' or 'map', got {seed_axis!r}")
 
 
 def tree_size(tree) -> int:
@@ -118,8 +130,12 @@ class StackTrainer:
   def build_state(self):
     raise NotImplementedError
 
-  def iteration(self) -> tuple[int, dict]:
-    """Collects and learns from some env steps; returns (steps taken, metrics)."""
+  def iteration(self):
+    """A generator over one iteration: it collects env steps, yields every batch it learns from,
+    is sent back `(state, metrics)` of the update on that batch (it stores the state), and
+    returns (steps taken, metrics). Who runs the update decides: `self.update` for this run
+    alone (`drive`), or one update vmapped over the seeds of several runs (`run_lockstep`).
+    """
     raise NotImplementedError
 
   def act_deterministic(self, params, stacks):
@@ -194,43 +210,131 @@ class StackTrainer:
   def state_params(self):
     return self.state.params
 
+  @property
+  def done(self) -> bool:
+    return self.env_steps >= int(self.config.train.total_steps)
+
+  def start_iteration(self):
+    """The generator of the next iteration (see `iteration`); `finish_iteration` books its result."""
+    self.episodes_done = []
+    self._iteration_tick = time.perf_counter()
+    return self.iteration()
+
+  def finish_iteration(self, steps: int, m: dict) -> None:
+    """Counts the steps, logs the iteration and its episodes, evaluates and checkpoints when due."""
+    cfg = self.config
+    self.host["env_steps"] += steps
+    self.host["iterations"] += 1
+    if self.episodes_done:
+      rets = [e[0] for e in self.episodes_done]
+      self.host["episodes"] += len(rets)
+      m.update({"train/episode_return": float(np.mean(rets)),
+                "train/episode_length": float(np.mean([e[1] for e in self.episodes_done])),
+                "train/episodes": len(rets)})
+    m.update({"steps_per_s": steps / (time.perf_counter() - self._iteration_tick), "wall_s": self.wall_s()})
+    self.metrics.write(self.env_steps, m)
+    due = self.env_steps // cfg.eval.every > self.host["last_eval_step"] // cfg.eval.every
+    eval_return = self.evaluate() if due or self.done else None
+    if eval_return is not None or self.env_steps - self._last_ckpt_step >= cfg.log.checkpoint_every:
+      self.save(eval_return)
+
+  def close(self) -> None:
+    self.vec.close()
+    self.metrics.close()
+    self.checkpointer.close()
+
+  def summary(self, stopped: bool) -> dict:
+    return {"algo": self.algo, "env_steps": self.env_steps, "last_eval": self.host["last_eval"],
+            "best_eval": self.host["best_eval"], "wall_s": self.wall_s(), "stopped": stopped}
+
   def run(self) -> dict:
     from tqdm import tqdm
-    cfg = self.config
-    total = int(cfg.train.total_steps)
-    self.episodes_done = []
-    with lfa_trainer._StopFlag() as stop, tqdm(total=total, initial=self.env_steps, unit="step",  # pylint: disable=protected-access
-                                               disable=not self.progress, dynamic_ncols=True) as bar:
+    with lfa_trainer._StopFlag() as stop, tqdm(total=int(self.config.train.total_steps), initial=self.env_steps,  # pylint: disable=protected-access
+                                               unit="step", disable=not self.progress, dynamic_ncols=True) as bar:
       try:
-        while self.env_steps < total and not stop.set:
-          tick = time.perf_counter()
-          self.episodes_done = []
-          steps, m = self.iteration()
-          self.host["env_steps"] += steps
-          self.host["iterations"] += 1
-          if self.episodes_done:
-            rets = [e[0] for e in self.episodes_done]
-            self.host["episodes"] += len(rets)
-            m.update({"train/episode_return": float(np.mean(rets)),
-                      "train/episode_length": float(np.mean([e[1] for e in self.episodes_done])),
-                      "train/episodes": len(rets)})
-          m.update({"steps_per_s": steps / (time.perf_counter() - tick), "wall_s": self.wall_s()})
-          self.metrics.write(self.env_steps, m)
+        while not self.done and not stop.set:
+          steps, m = drive(self.start_iteration(), lambda batch: self.update(self.state, batch))
+          self.finish_iteration(steps, m)
           bar.update(steps)
-          due = self.env_steps // cfg.eval.every > self.host["last_eval_step"] // cfg.eval.every
-          eval_return = self.evaluate() if due or self.env_steps >= total else None
-          if eval_return is not None or self.env_steps - self._last_ckpt_step >= cfg.log.checkpoint_every:
-            self.save(eval_return)
           if self.host["last_eval"] is not None:
             bar.set_postfix_str(f"eval {self.host['last_eval']:.1f}")
         if stop.set:
           self.save()
       finally:
-        self.vec.close()
-        self.metrics.close()
-        self.checkpointer.close()
-    return {"algo": self.algo, "env_steps": self.env_steps, "last_eval": self.host["last_eval"],
-            "best_eval": self.host["best_eval"], "wall_s": self.wall_s(), "stopped": stop.set}
+        self.close()
+    return self.summary(stop.set)
+
+
+def drive(iteration, update):
+  """Runs an iteration generator (`StackTrainer.iteration`) to its end, answering each batch it
+  yields with `update(batch) -> (state, metrics)`; returns what the generator returns."""
+  try:
+    batch = next(iteration)
+    while True:
+      batch = iteration.send(update(batch))
+  except StopIteration as end:
+    return end.value
+
+
+def stack_trees(trees, xp=jnp):
+  """Pytrees of one structure -> one pytree with a leading axis (jnp for device state, np for host batches)."""
+  return jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *trees)
+
+
+def index_tree(tree, i: int):
+  return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+def run_lockstep(trainers, batched_update, progress: bool = True) -> list[dict]:
+  """Trains several runs (one per seed) side by side, their updates batched over a leading seed axis.
+
+  Each round starts one iteration of every unfinished run; whenever the runs still going
+  have each yielded a batch, `batched_update(states, batches) -> (states, metrics)` (all
+  with a leading axis over those runs, e.g. a jit of `jax.vmap(update)`) runs once for all
+  of them. Every run keeps its own envs, replay, host RNG, metrics, evaluations and
+  checkpoints, so a run's workdir is that of a run trained alone, and it resumes alone or
+  together. Returns each run's summary.
+  """
+  from tqdm import tqdm
+  total = sum(int(t.config.train.total_steps) for t in trainers)
+  with lfa_trainer._StopFlag() as stop, tqdm(total=total, initial=sum(t.env_steps for t in trainers), unit="step",  # pylint: disable=protected-access
+                                             disable=not progress, dynamic_ncols=True) as bar:
+    try:
+      while not stop.set:
+        active = [t for t in trainers if not t.done]
+        if not active:
+          break
+        gens = [t.start_iteration() for t in active]
+        pending, results = {}, {}
+
+        def advance(i, answer):
+          try:
+            pending[i] = next(gens[i]) if answer is None else gens[i].send(answer)
+          except StopIteration as end:
+            results[i] = end.value
+
+        for i in range(len(active)):
+          advance(i, None)
+        while pending:
+          idx = sorted(pending)
+          states = stack_trees([active[i].state for i in idx])
+          batches = stack_trees([pending.pop(i) for i in idx], np)
+          states, metrics = batched_update(states, batches)
+          for j, i in enumerate(idx):
+            advance(i, (index_tree(states, j), index_tree(metrics, j)))
+        for i, t in enumerate(active):
+          t.finish_iteration(*results[i])
+          bar.update(results[i][0])
+      if stop.set:
+        for t in trainers:
+          t.save()
+    finally:
+      for t in trainers:
+        try:
+          t.close()
+        except Exception:  # close every run's envs even if one fails
+          log.exception("closing %s", t.workdir)
+  return [t.summary(stop.set) for t in trainers]
 
 
 def restore_params(workdir, algo: str, build_target, step: Optional[int] = None):

@@ -165,10 +165,13 @@ def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, d
   return state, metrics
 
 
-def make_update(config):
-  """Jitted `update(state, rollout) -> (state, metrics)`, the state donated."""
+def make_update(config, seed_axis: str | None = None):
+  """Jitted `update(state, rollout) -> (state, metrics)`, the state donated.
+
+  seed_axis 'vmap' or 'map' (`lax.map`): states, rollouts and metrics carry a leading seed axis.
+  """
   cfg = learner_lib._freeze(config)  # pylint: disable=protected-access
-  return jax.jit(lambda s, r: _update(s, r, cfg), donate_argnums=0)
+  return jax.jit(common.over_seeds(lambda s, r: _update(s, r, cfg), seed_axis), donate_argnums=0)
 
 
 def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> ActOut:
@@ -245,7 +248,7 @@ class Trainer(common.StackTrainer):
     rollout = self.collect()
     collect_s = time.perf_counter() - tick
     tick = time.perf_counter()
-    self.state, metrics = self.update(self.state, rollout)
+    self.state, metrics = yield rollout
     metrics = {k: float(v) for k, v in metrics.items()}
     metrics.update({"time/collect_s": collect_s, "time/ppo_s": time.perf_counter() - tick,
                     "noise_scale": float(self._noise())})

@@ -328,10 +328,13 @@ def _update(state: SACState, batch: framestack.Transitions, config) -> tuple[SAC
   return new_state, metrics
 
 
-def make_update(config):
-  """Jitted `update(state, batch: Transitions) -> (state, metrics)`, the state donated."""
+def make_update(config, seed_axis: str | None = None):
+  """Jitted `update(state, batch: Transitions) -> (state, metrics)`, the state donated.
+
+  seed_axis 'vmap' or 'map' (`lax.map`): states, batches and metrics carry a leading seed axis.
+  """
   cfg = learner_lib._freeze(config)  # pylint: disable=protected-access
-  return jax.jit(lambda s, b: _update(s, b, cfg), donate_argnums=0)
+  return jax.jit(common.over_seeds(lambda s, b: _update(s, b, cfg), seed_axis), donate_argnums=0)
 
 
 # ----------------------------------------------------------------------------- acting
@@ -430,7 +433,7 @@ class Trainer(common.StackTrainer):
       if owed:
         tick = time.perf_counter()
         for _ in range(owed):
-          self.state, metrics = self.update(self.state, self.replay.sample(self.rng, int(sac.batch)))
+          self.state, metrics = yield self.replay.sample(self.rng, int(sac.batch))
         jax.block_until_ready(metrics)
         update_s += time.perf_counter() - tick
         n_updates += owed
