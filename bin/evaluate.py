@@ -14,7 +14,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 from absl import app, flags
 
 from lfa_jax import export

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Any, Callable, MutableMapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -58,3 +58,20 @@ def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequen
   finally:
     for env in envs:
       env.close()
+
+
+def record(host: MutableMapping[str, Any], writer, step: int, returns: Sequence[float], wall_s: float) -> float:
+  """Books one evaluation of a run: host['last_eval'] and host['best_eval'], and the eval/* metrics at `step`.
+
+  Every trainer (LFA single- and multi-seed, the baselines) books evaluations through this, so
+  their metrics.jsonl and best-checkpoint bookkeeping agree. Returns the mean return.
+  """
+  returns = np.asarray(returns, np.float64)
+  mean = float(np.mean(returns))
+  host["last_eval"] = mean
+  if host.get("best_eval") is None or mean > host["best_eval"]:
+    host["best_eval"] = mean
+  writer.write(step, {"eval/return_mean": mean, "eval/return_std": float(np.std(returns)),
+                      "eval/return_min": float(np.min(returns)), "eval/return_max": float(np.max(returns)),
+                      "wall_s": wall_s})
+  return mean

@@ -9,7 +9,6 @@ params without optimiser state, small enough to commit.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 from pathlib import Path
 from typing import Optional, Sequence

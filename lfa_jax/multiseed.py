@@ -441,14 +441,7 @@ class MultiSeedTrainer:
     for run, params in zip(self.runs, self.per_seed_params()):
       returns = evaluation.evaluate(params, run.eval_env_fn, trainer.eval_env_seeds(run.config),
                                     self.act_deterministic)
-      mean = float(np.mean(returns))
-      run.host["last_eval"] = mean
-      if run.host["best_eval"] is None or mean > run.host["best_eval"]:
-        run.host["best_eval"] = mean
-      run.metrics.write(self.env_steps, {"eval/return_mean": mean, "eval/return_std": float(np.std(returns)),
-                                         "eval/return_min": float(np.min(returns)),
-                                         "eval/return_max": float(np.max(returns)), "wall_s": self.wall_s()})
-      means.append(mean)
+      means.append(evaluation.record(run.host, run.metrics, self.env_steps, returns, self.wall_s()))
     self.host["last_eval_step"] = self.env_steps
     return means
 

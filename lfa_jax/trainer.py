@@ -32,10 +32,9 @@ import logging
 import signal
 import time
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from lfa_jax import actor as actor_lib
@@ -215,14 +214,8 @@ class Trainer:
   def evaluate(self) -> float:
     returns = evaluation.evaluate(self.state.params, self.eval_env_fn, eval_env_seeds(self.config),
                                   self.learner.act_deterministic)
-    mean = float(np.mean(returns))
-    self.host["last_eval"], self.host["last_eval_step"] = mean, self.env_steps
-    if self.host["best_eval"] is None or mean > self.host["best_eval"]:
-      self.host["best_eval"] = mean
-    self.metrics.write(self.env_steps, {"eval/return_mean": mean, "eval/return_std": float(np.std(returns)),
-                                        "eval/return_min": float(np.min(returns)),
-                                        "eval/return_max": float(np.max(returns)), "wall_s": self.wall_s()})
-    return mean
+    self.host["last_eval_step"] = self.env_steps
+    return evaluation.record(self.host, self.metrics, self.env_steps, returns, self.wall_s())
 
   def _log_episodes(self, rollout) -> list:
     episodes = rollout.episodes()

@@ -11,7 +11,7 @@ import pytest
 
 from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
-from lfa_jax import export, learner as learner_lib, metrics, networks as nets, toy, trainer
+from lfa_jax import export, metrics, networks as nets, toy, trainer
 from lfa_jax.baselines import framestack, ppo_stack, sac_stack
 
 from conftest import small_config

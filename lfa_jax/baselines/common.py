@@ -20,7 +20,7 @@ import functools
 import logging
 import time
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Mapping, Optional
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +29,7 @@ import numpy as np
 from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
+from lfa_jax import evaluation
 from lfa_jax import metrics as metrics_lib
 from lfa_jax import networks as nets
 from lfa_jax import trainer as lfa_trainer
@@ -198,14 +199,8 @@ class StackTrainer:
     returns = framestack.evaluate_stacked(
         self.act_deterministic, self.state_params(), self.eval_env_fn, lfa_trainer.eval_env_seeds(self.config),
         self.k, None if spec.discrete else np.asarray(spec.low), None if spec.discrete else np.asarray(spec.high))
-    mean = float(np.mean(returns))
-    self.host["last_eval"], self.host["last_eval_step"] = mean, self.env_steps
-    if self.host["best_eval"] is None or mean > self.host["best_eval"]:
-      self.host["best_eval"] = mean
-    self.metrics.write(self.env_steps, {"eval/return_mean": mean, "eval/return_std": float(np.std(returns)),
-                                        "eval/return_min": float(np.min(returns)),
-                                        "eval/return_max": float(np.max(returns)), "wall_s": self.wall_s()})
-    return mean
+    self.host["last_eval_step"] = self.env_steps
+    return evaluation.record(self.host, self.metrics, self.env_steps, returns, self.wall_s())
 
   def state_params(self):
     return self.state.params

@@ -39,7 +39,7 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Any, Mapping, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
