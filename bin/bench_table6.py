@@ -3,8 +3,10 @@
 
   python bin/bench_table6.py                                  # the real configs (slow on CPU: hours)
   python bin/bench_table6.py --smoke                          # tiny sizes, a few minutes: plumbing only
+  python bin/bench_table6.py --rows results/bench_table6.json --returns takecover/lfa=runs/ablate/joint
+                                                              # re-print saved rows with other returns
   python bin/bench_table6.py --train_steps 20480 --returns \\
-      takecover/lfa=runs/takecover,takecover/ppo_stack=runs/takecover_ppo_stack
+      takecover/lfa=runs/ablate/joint,takecover/ppo_stack=runs/ablate/ppo_stack
 
 Every (env, algo) cell runs in a child process of its own, one after another, so
 peak host memory (getrusage ru_maxrss) and device memory are that cell's alone.
@@ -24,7 +26,8 @@ Per cell:
   buffers@cap    bytes of the replay at capacity plus the rollout (numpy allocates lazily, so a
                  short run's RSS leaves out the part of the replay it never wrote)
   device peak    peak device bytes in use (GPU only; '-' on CPU)
-  return         the last eval/return_mean (and its step) of a finished workdir, if given
+  return         the last eval/return_mean (and its step) of a finished workdir, if given; of a
+                 bin/ablate.py variant folder, mean +- std over its seeds
 
 Ratios against LFA follow the table (the paper claims LFA trains 30 to 43% faster,
 uses about half the memory and has the lowest latency; this prints what it finds).
@@ -68,8 +71,11 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--channels", default=None, help="comma-separated conv filters, e.g. 32,64,128,256")
   p.add_argument("--conv_impl", default=None)
   p.add_argument("--compute_dtype", default=None)
-  p.add_argument("--returns", default="", help="env/algo=workdir,... finished runs to read the return from")
+  p.add_argument("--returns", default="", help="env/algo=workdir,... finished runs (or bin/ablate.py variant "
+                 "folders) to read the return from")
   p.add_argument("--out", default=None, help="also write the rows as JSON here")
+  p.add_argument("--rows", default=None, help="measure nothing: print the table of rows saved by --out, with the "
+                 "returns re-read from --returns")
   p.add_argument("--child", default=None, help=argparse.SUPPRESS)  # env/algo, run inside a child process
   return p
 
@@ -248,9 +254,23 @@ def _child(args) -> None:
 
 
 def _read_return(workdir: str):
+  """(mean, step, std, n) of the last eval/return_mean: of one run, or over the seeds of a
+  bin/ablate.py variant folder (seeds.json; std with ddof=1, step the smallest)."""
+  import numpy as np
   from lfa_jax import metrics
-  evals = [r for r in metrics.read_metrics(workdir) if "eval/return_mean" in r]
-  return (evals[-1]["eval/return_mean"], evals[-1]["step"]) if evals else None
+  seeds_file = Path(workdir) / "seeds.json"
+  runs = ([Path(workdir) / f"seed_{s}" for s in json.loads(seeds_file.read_text())["seeds"]]
+          if seeds_file.exists() else [Path(workdir)])
+  last = []
+  for run in runs:
+    evals = [r for r in metrics.read_metrics(run) if "eval/return_mean" in r]
+    if evals:
+      last.append((evals[-1]["eval/return_mean"], evals[-1]["step"]))
+  if not last:
+    return None
+  values = np.array([v for v, _ in last])
+  return (float(values.mean()), min(st for _, st in last), float(values.std(ddof=1)) if len(last) > 1 else None,
+          len(last))
 
 
 def _mb(x):
@@ -259,6 +279,14 @@ def _mb(x):
 
 def _fmt(x, spec=".1f"):
   return "-" if x is None or x != x else format(x, spec)
+
+
+def _fmt_return(ret) -> str:
+  if not ret:
+    return "-"
+  if len(ret) > 2 and ret[2] is not None:
+    return f"{ret[0]:.1f} +- {ret[2]:.1f} (n={ret[3]}, {ret[1]:,})"
+  return f"{ret[0]:.1f} ({ret[1]:,})"
 
 
 def _table(rows: list[dict]) -> str:
@@ -271,7 +299,7 @@ def _table(rows: list[dict]) -> str:
                   f"{_fmt(r['act_ms_bN'], '.2f')} (N={r['num_envs']})", _fmt(r.get("train_s_per_100k"), ",.0f"),
                   _fmt(r.get("train_s_per_100k_with_stage1"), ",.0f"), _mb(r.get("peak_rss_bytes")),
                   _mb(r.get("replay_bytes_at_capacity")), _mb(r.get("device_peak_bytes")),
-                  "-" if not ret else f"{ret[0]:.1f} ({ret[1]:,})"))
+                  _fmt_return(ret)))
   widths = [max(len(str(l[i])) for l in lines) for i in range(len(head))]
   out = ["  ".join(str(c).ljust(w) for c, w in zip(l, widths)) for l in lines]
   out.insert(1, "  ".join("-" * w for w in widths))
@@ -318,11 +346,17 @@ def main() -> int:
     returns[cell] = path
   forwarded = []
   for k, v in vars(args).items():
-    if k in ("out", "returns", "child", "envs", "algos") or v is None or v is False:
+    if k in ("out", "returns", "child", "envs", "algos", "rows") or v is None or v is False:
       continue
     forwarded += [f"--{k}"] if v is True else [f"--{k}", str(v)]
   rows = []
-  for env in args.envs.split(","):
+  if args.rows:
+    rows = json.loads(Path(args.rows).read_text())
+    for row in rows:
+      path = returns.get(f"{row['env']}/{row['algo']}")
+      if path:
+        row["return"] = _read_return(path) if Path(path).exists() else None
+  for env in args.envs.split(",") if not args.rows else ():
     for algo in args.algos.split(","):
       if algo not in ALGOS or env not in ENVS:
         raise SystemExit(f"unknown cell {env}/{algo}; envs {ENVS}, algos {ALGOS}")
