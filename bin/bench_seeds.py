@@ -5,6 +5,8 @@
       --set train.pretrain_steps=10000 --set train.pretrain_epochs=1
   python bin/bench_seeds.py --config configs/smoke.py --steps 1024 --seeds 0,1 \\
       --set train.pretrain_steps=512 --set train.pretrain_epochs=1          # a smoke test
+  python bin/bench_seeds.py --config configs/takecover_ppo_stack_cpu.py --steps 4096 --seeds 0,1,2
+                                          # a baseline: lockstep seeds (vmap, map) vs a loop
 
 One run measures, each in a fresh child process (the parent times it, so process start,
 imports and XLA compiles are included, as a user pays them):
@@ -19,7 +21,8 @@ evaluates at its end. "s / 10k" is the wall-clock to advance every seed of the s
 environments, Stage 2), actor (act_fn calls and host copies, Stage 2), learner (PPO +
 representation updates + pre-training epochs; in one process these are the one call for
 all seeds) and other (the rest: start-up, compiles, Stage 1 collection, evaluation,
-checkpoints, replay). Goals (issue 6): N seeds in one process <= 0.9x N separate runs on
+checkpoints, replay); for the baselines env is ppo_stack's collection (envs and acting) and
+learner their updates. Goals (issue 6): N seeds in one process <= 0.9x N separate runs on
 CPU; < 2x one seed on a GPU.
 """
 
@@ -63,10 +66,16 @@ def make_config(path: str, steps: int, overrides):
 
 
 def child(kind: str, workdir: str, seeds, seed_exec: str) -> None:
+  from lfa_jax import baselines
   from lfa_jax import checkpoint as ckpt_lib
   from lfa_jax import multiseed, trainer
   config = ckpt_lib.load_config(Path(workdir) / "base")
-  if kind == "single":
+  if config.get("algo", "lfa") != "lfa":  # a frame-stack baseline: lockstep seeds or a loop
+    if kind == "single":
+      baselines.train(multiseed.seed_config(config, seeds[0]), workdir, progress=False)
+    else:
+      baselines.train_seeds(config, seeds, workdir, progress=False, seed_exec=seed_exec)
+  elif kind == "single":
     trainer.train(multiseed.seed_config(config, seeds[0]), workdir, progress=False)
   else:
     multiseed.train(config, seeds, workdir, progress=False, seed_exec=seed_exec)
@@ -93,11 +102,11 @@ def _split(metric_dirs, shared_learner: bool) -> dict:
   out = {"env": 0.0, "actor": 0.0, "learner": 0.0}
   for i, d in enumerate(metric_dirs):
     for r in metrics_lib.read_metrics(d):
-      out["env"] += float(r.get("time/env_s", 0.0))
+      out["env"] += float(r.get("time/env_s", 0.0)) + float(r.get("time/collect_s", 0.0))  # ppo_stack: env + act
       out["actor"] += float(r.get("time/act_s", 0.0))
       if i == 0 or not shared_learner:  # one process: one learner call for all seeds, logged by each
-        out["learner"] += float(r.get("time/ppo_s", 0.0)) + float(r.get("time/rep_s", 0.0)) + \
-            float(r.get("pretrain/epoch_s", 0.0))
+        out["learner"] += sum(float(r.get(k, 0.0)) for k in ("time/ppo_s", "time/rep_s", "pretrain/epoch_s",
+                                                             "time/update_s"))
   return out
 
 
@@ -126,7 +135,7 @@ def main(argv=None) -> int:
   config = make_config(a.config, a.steps, a.set)
   root = Path(a.workdir) / time.strftime("%Y%m%d-%H%M%S")
   import jax
-  print(f"config {a.config} ({config.env_name}, {config.variant}), {a.steps} steps per seed, seeds {seeds}, "
+  print(f"config {a.config} ({config.env_name}, {config.algo if config.algo != 'lfa' else config.variant}), {a.steps} steps per seed, seeds {seeds}, "
         f"backend {jax.default_backend()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; workdirs {root}",
         flush=True)
   n = len(seeds)

@@ -212,8 +212,16 @@ class StackTrainer:
   def start_iteration(self):
     """The generator of the next iteration (see `iteration`); `finish_iteration` books its result."""
     self.episodes_done = []
+    self.learn_s = 0.0  # seconds in updates this iteration, added by the driver (`learn`, `run_lockstep`)
     self._iteration_tick = time.perf_counter()
     return self.iteration()
+
+  def learn(self, batch):
+    """This run's own update on `batch` (the single-run driver), timed into learn_s."""
+    tick = time.perf_counter()
+    out = jax.block_until_ready(self.update(self.state, batch))
+    self.learn_s += time.perf_counter() - tick
+    return out
 
   def finish_iteration(self, steps: int, m: dict) -> None:
     """Counts the steps, logs the iteration and its episodes, evaluates and checkpoints when due."""
@@ -248,7 +256,7 @@ class StackTrainer:
                                                unit="step", disable=not self.progress, dynamic_ncols=True) as bar:
       try:
         while not self.done and not stop.set:
-          steps, m = drive(self.start_iteration(), lambda batch: self.update(self.state, batch))
+          steps, m = drive(self.start_iteration(), self.learn)
           self.finish_iteration(steps, m)
           bar.update(steps)
           if self.host["last_eval"] is not None:
@@ -314,8 +322,11 @@ def run_lockstep(trainers, batched_update, progress: bool = True) -> list[dict]:
           idx = sorted(pending)
           states = stack_trees([active[i].state for i in idx])
           batches = stack_trees([pending.pop(i) for i in idx], np)
-          states, metrics = batched_update(states, batches)
+          tick = time.perf_counter()
+          states, metrics = jax.block_until_ready(batched_update(states, batches))
+          learn_s = time.perf_counter() - tick
           for j, i in enumerate(idx):
+            active[i].learn_s += learn_s  # one call for all: each run logs all of it, as LFA's multiseed does
             advance(i, (index_tree(states, j), index_tree(metrics, j)))
         for i, t in enumerate(active):
           t.finish_iteration(*results[i])

@@ -247,10 +247,9 @@ class Trainer(common.StackTrainer):
     tick = time.perf_counter()
     rollout = self.collect()
     collect_s = time.perf_counter() - tick
-    tick = time.perf_counter()
     self.state, metrics = yield rollout
     metrics = {k: float(v) for k, v in metrics.items()}
-    metrics.update({"time/collect_s": collect_s, "time/ppo_s": time.perf_counter() - tick,
+    metrics.update({"time/collect_s": collect_s, "time/ppo_s": self.learn_s,
                     "noise_scale": float(self._noise())})
     return int(np.prod(rollout.rewards.shape)), metrics
 

@@ -415,7 +415,7 @@ class Trainer(common.StackTrainer):
     n, sac = int(cfg.train.num_envs), cfg.sac
     key = jax.random.fold_in(jax.random.PRNGKey(int(cfg.seed) + 104729), int(self.host["iterations"]))
     steps, metrics, n_updates = 0, {}, 0
-    act_s = update_s = 0.0
+    act_s = 0.0
     for _ in range(int(cfg.train.rollout_len)):
       before = self.env_steps + steps
       if before < sac.learning_starts:
@@ -430,17 +430,13 @@ class Trainer(common.StackTrainer):
       steps += n
       owed = (max(0, before + n - sac.learning_starts) // sac.update_every
               - max(0, before - sac.learning_starts) // sac.update_every)
-      if owed:
-        tick = time.perf_counter()
-        for _ in range(owed):
-          self.state, metrics = yield self.replay.sample(self.rng, int(sac.batch))
-        jax.block_until_ready(metrics)
-        update_s += time.perf_counter() - tick
-        n_updates += owed
+      for _ in range(owed):
+        self.state, metrics = yield self.replay.sample(self.rng, int(sac.batch))
+      n_updates += owed
       if before + n >= cfg.train.total_steps:
         break
     out = {k: float(v) for k, v in metrics.items()}
-    out.update({"time/act_s": act_s, "time/update_s": update_s, "sac/updates": n_updates,
+    out.update({"time/act_s": act_s, "time/update_s": self.learn_s, "sac/updates": n_updates,
                 "replay/size": len(self.replay)})
     return steps, out
 
