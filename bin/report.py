@@ -63,7 +63,7 @@ def load_variant(workdir: Path, seeds=None) -> dict:
       missing[s] = "no evaluation"
       continue
     if recs[-1]["step"] < total:
-      missing[s] = f"unfinished (last evaluation at step {recs[-1]['step']} of {total})"
+      missing[s] = f"unfinished, last evaluation at step {recs[-1]['step']} of {total}"
       continue
     finals[s] = float(recs[-1][KEY])
     curves[s] = (np.array([r["step"] for r in recs]), np.array([float(r[KEY]) for r in recs]))
