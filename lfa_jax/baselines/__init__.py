@@ -53,8 +53,7 @@ def evaluate(workdir, seeds: Optional[Sequence[int]] = None, episodes: int = 10,
           "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
 
 
-SEEDS_FILE = "seeds.json"
-SUMMARY_FILE = "summary.json"
+from lfa_jax.multiseed import SEEDS_FILE, SUMMARY_FILE  # noqa: E402  the layout of an LFA variant folder
 
 
 def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True, seed_exec: Optional[str] = None) -> dict:
@@ -94,13 +93,10 @@ def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True, se
   if seeds_path.exists() and json.loads(seeds_path.read_text())["seeds"] != seeds:
     raise ckpt_lib.CheckpointError(f"{root} holds seeds {json.loads(seeds_path.read_text())['seeds']}, not {seeds}; "
                                    f"pass the same --seeds to resume, or use a new --workdir")
-  _write_json(seeds_path, {"seeds": seeds})
+  multiseed._write_json(seeds_path, {"seeds": seeds})
 
   def seed_config(s):
-    c = config.copy_and_resolve_references()
-    with c.unlocked():
-      c.seed = s
-    return config_lib.validate(c)
+    return config_lib.validate(multiseed.seed_config(config, s))
 
   runs, stopped = {}, False
   if seed_exec == "loop":
@@ -130,13 +126,6 @@ def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True, se
                         else max(float(r["wall_s"]) for r in runs.values())),
              "last_eval": {str(s): r["last_eval"] for s, r in runs.items()},
              "best_eval": {str(s): r["best_eval"] for s, r in runs.items()}}
-  _write_json(root / SUMMARY_FILE, summary)
+  multiseed._write_json(root / SUMMARY_FILE, summary)
   return dict(summary, stopped=stopped)
 
-
-def _write_json(path, obj) -> None:
-  import json
-  import os
-  tmp = path.with_suffix(path.suffix + ".tmp")
-  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-  os.replace(tmp, path)
