@@ -36,7 +36,8 @@ BEST_METRIC = "eval_return"
 RESUMABLE_CHANGES = ("train.total_steps", "log.checkpoint_every", "log.keep", "log.tensorboard", "eval.every",
                      "train.actor_mode", "train.env_workers",
                      "net.conv_impl", "net.compute_dtype",  # these two: same function, other kernels
-                     "train.seed_exec")  # multi-seed execution: same numerics
+                     "train.seed_exec",  # multi-seed execution: same numerics
+                     "log.machine")  # where the run (re)started: informational
 
 
 class CheckpointError(RuntimeError):

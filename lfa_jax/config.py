@@ -52,7 +52,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.net.hidden = 256
   # Conv implementation: 'flax' (nn.Conv / nn.ConvTranspose), 'matmul' or 'gemm' (same function, fast on CPU).
   c.net.conv_impl = "gemm"
-  # Dtype of conv/matmul compute; params stay float32. 'float32' or 'bfloat16'.
+  # Dtype of conv/matmul compute; params stay float32. 'float32', 'bfloat16' or 'auto' (lfa_jax.hardware: resolved at start).
   c.net.compute_dtype = "float32"
   # Add the optional state-action value head Q(x, a), regressed on the GAE returns.
   c.net.q_head = False
@@ -168,6 +168,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.log.tensorboard = True
   # Store the replay buffer in checkpoints, so a resumed run continues with the same data.
   c.log.save_replay = True
+  # Machine of the run's latest start (CPU model, bf16 flags, JAX backend); set at start by lfa_jax.hardware.
+  c.log.machine = ""
   return c
 
 
@@ -196,8 +198,8 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
   net = config.get("net", {})
   if net.get("conv_impl", "gemm") not in layers.IMPLS:
     raise ValueError(f"net.conv_impl must be one of {layers.IMPLS}, got {net['conv_impl']!r}")
-  if net.get("compute_dtype", "float32") not in ("float32", "bfloat16"):
-    raise ValueError(f"net.compute_dtype must be 'float32' or 'bfloat16', got {net['compute_dtype']!r}")
+  if net.get("compute_dtype", "float32") not in ("float32", "bfloat16", "auto"):
+    raise ValueError(f"net.compute_dtype must be 'float32', 'bfloat16' or 'auto', got {net['compute_dtype']!r}")
   algo = config.get("algo", "lfa")
   if algo not in ALGOS:
     raise ValueError(f"unknown algo {algo!r}; expected one of {ALGOS}")
@@ -255,10 +257,12 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   * train.rep_every 100 -> 400: a quarter of the representation updates (500 over the
     run instead of 2,000); at 100 they would be ~85% of the wall clock.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
-  * net.compute_dtype float32 -> bfloat16 (params, optimiser state and losses stay float32):
-    the representation update at batch 256 goes from 2.03 s to 0.96 s and an acting call
-    at batch 8 from 3.8 to 1.9 ms (bin/bench_learner.py); the smoke config learns the toy
-    task as well in bf16 as in f32 (tests/test_train.py).
+  * net.compute_dtype float32 -> 'auto' (params, optimiser state and losses stay float32):
+    bfloat16 where the CPU computes it natively (AMX-BF16 / AVX512-BF16) or on a GPU,
+    float32 elsewhere (`lfa_jax.hardware`). On an AMX-BF16 CPU the representation update
+    at batch 256 goes from 2.03 s to 0.96 s and an acting call at batch 8 from 3.8 to
+    1.9 ms (bin/bench_learner.py); on a Xeon without bf16 it is emulated and barely faster
+    than f32. The smoke config learns the toy task as well in bf16 as in f32 (tests/test_train.py).
   * sac.update_every 1 -> 8 and sac.batch 256 -> 128 (the sac_stack baseline's, through
     `baseline_config`): one SAC update (encoder forward + backward, plus two forward passes
     over the next stacks) costs a large fraction of a second here, so one per env step over
@@ -269,7 +273,7 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   c.train.pretrain_epochs = 3
   c.train.rep_every = 400
   c.train.policy_batch = 128
-  c.net.compute_dtype = "bfloat16"
+  c.net.compute_dtype = "auto"
   # Read by the sac_stack baseline only (`baseline_config`), so its cpu configs follow from LFA's.
   c.sac.update_every = 8
   c.sac.batch = 128

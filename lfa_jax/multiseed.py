@@ -58,6 +58,7 @@ from lfa_jax import actor as actor_lib
 from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax import evaluation
+from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
 from lfa_jax import metrics as metrics_lib
@@ -330,6 +331,7 @@ class MultiSeedTrainer:
       raise ValueError(f"the multi-seed trainer trains LFA variants; config.algo is {config.algo!r}")
     check_variant(config.variant)
     self.seeds = check_seeds(seeds)
+    config = hardware.resolve_config(config, workdir)  # before the networks and config.json
     self.configs = [seed_config(config, s) for s in self.seeds]
     trainer._check_schedule(self.configs[0])
     self.config = self.configs[0]

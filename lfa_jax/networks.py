@@ -33,6 +33,7 @@ import numpy as np
 from flax import struct
 
 from lfa_jax import config as config_lib
+from lfa_jax import hardware
 from lfa_jax.layers import ConvDown, ConvUp
 
 _LOG_2PI = float(np.log(2 * np.pi))
@@ -240,7 +241,7 @@ def make_spec(obs_shape: Sequence[int], action_spec: ActionSpec | gym.Space, con
       channels=channels,
       hidden=int(net["hidden"]),
       conv_impl=net["conv_impl"],
-      compute_dtype=net["compute_dtype"],
+      compute_dtype=hardware.resolve_compute_dtype(net["compute_dtype"]),  # 'auto' here only outside a trainer
       use_predictor=config["variant"] != "nodp",
       q_head=bool(net["q_head"]),
       init_log_std=float(net["init_log_std"]),

@@ -42,6 +42,7 @@ from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
 from lfa_jax import evaluation
+from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
 from lfa_jax import metrics as metrics_lib
@@ -157,6 +158,7 @@ class Trainer:
   def __init__(self, config, workdir: str, progress: bool = True):
     config_lib.validate(config)
     _check_schedule(config)
+    config = hardware.resolve_config(config, workdir)  # before the networks and config.json
     self.config = config
     self.workdir = Path(workdir)
     self.progress = progress

@@ -470,7 +470,7 @@ def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
     assert c[key] == lfa[key]
   for group in ("eval", "optim", "sac"):
     assert c[group].to_dict() == lfa[group].to_dict()
-  assert c.train.total_steps == lfa.train.total_steps and c.net.compute_dtype == "bfloat16"
+  assert c.train.total_steps == lfa.train.total_steps and c.net.compute_dtype == "auto"
   assert (lfa.algo, lfa.env.frame_stack) == ("lfa", 1)  # a copy: the LFA config is unchanged
   # The config files are this function of the LFA ones.
   for env in ("takecover", "carracing"):

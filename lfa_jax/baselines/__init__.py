@@ -80,6 +80,7 @@ def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True, se
 
   from lfa_jax import checkpoint as ckpt_lib
   from lfa_jax import config as config_lib
+  from lfa_jax import hardware
   from lfa_jax import multiseed
   from lfa_jax.baselines import common
 
@@ -88,6 +89,7 @@ def train_seeds(config, seeds: Sequence[int], workdir, progress: bool = True, se
   seed_exec = multiseed.resolve_seed_exec(seed_exec or config.train.seed_exec)
   seeds = multiseed.check_seeds(seeds)
   root = Path(workdir)
+  config = hardware.resolve_config(config, root)  # before the networks and config.json
   ckpt_lib.write_config(root, config)  # refuses a folder of another algo or config
   seeds_path = root / SEEDS_FILE
   if seeds_path.exists() and json.loads(seeds_path.read_text())["seeds"] != seeds:

@@ -30,6 +30,7 @@ from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
 from lfa_jax import evaluation
+from lfa_jax import hardware
 from lfa_jax import metrics as metrics_lib
 from lfa_jax import networks as nets
 from lfa_jax import trainer as lfa_trainer
@@ -51,7 +52,8 @@ def encoder_module(config, obs_shape) -> nets.Encoder:
   stride = 2 ** len(channels)
   if len(obs_shape) != 3 or obs_shape[0] != obs_shape[1] or obs_shape[0] % stride:
     raise ValueError(f"stacked observations must be [H, H, C] with H divisible by {stride}, got {obs_shape}")
-  return nets.Encoder(channels, int(net.latent_dim), net.conv_impl, jnp.dtype(net.compute_dtype))
+  return nets.Encoder(channels, int(net.latent_dim), net.conv_impl,
+                      jnp.dtype(hardware.resolve_compute_dtype(net.compute_dtype)))
 
 
 def features(encoder: nets.Encoder, enc_params, obs: jax.Array) -> jax.Array:
@@ -85,6 +87,7 @@ class StackTrainer:
     config_lib.validate(config)
     if config.algo != self.algo:
       raise ValueError(f"{type(self).__name__} trains algo {self.algo!r}, the config says {config.algo!r}")
+    config = hardware.resolve_config(config, workdir)  # before the networks and config.json
     self.config = config
     self.workdir = Path(workdir)
     self.progress = progress

@@ -26,6 +26,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
 from lfa_jax import networks as nets
@@ -70,7 +71,8 @@ def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> nets.NetSpec:
   return nets.NetSpec(
       obs_shape=tuple(int(s) for s in obs_shape), action=action_spec, latent_dim=int(net.latent_dim),
       channels=tuple(int(c) for c in net.channels), hidden=int(net.hidden), conv_impl=net.conv_impl,
-      compute_dtype=net.compute_dtype, use_predictor=True,  # policy_input_dim = 2 D, the feature width
+      compute_dtype=hardware.resolve_compute_dtype(net.compute_dtype),
+      use_predictor=True,  # policy_input_dim = 2 D, the feature width
       q_head=False, init_log_std=float(net.init_log_std))
 
 

@@ -47,6 +47,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import networks as nets
 from lfa_jax.baselines import common, framestack
@@ -112,7 +113,8 @@ def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> SACSpec:
   net = config.net
   common.encoder_module(config, obs_shape)
   return SACSpec(tuple(int(s) for s in obs_shape), action_spec, int(net.latent_dim),
-                 tuple(int(c) for c in net.channels), int(net.hidden), net.conv_impl, net.compute_dtype)
+                 tuple(int(c) for c in net.channels), int(net.hidden), net.conv_impl,
+                 hardware.resolve_compute_dtype(net.compute_dtype))
 
 
 def _modules(spec: SACSpec):
