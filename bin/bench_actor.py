@@ -191,6 +191,8 @@ def main(argv=None):
   args = parser.parse_args(argv)
   NET_OVERRIDES.update({k: v for k, v in (("conv_impl", args.conv_impl), ("compute_dtype", args.compute_dtype)) if v})
   print("$ python " + " ".join(sys.argv))
+  from lfa_jax import hardware
+  print("\n".join(hardware.header_lines()))
   print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
   try:
     from lfa_jax import envs

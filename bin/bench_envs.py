@@ -40,6 +40,8 @@ def main(argv=None):
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args(argv)
   print("$ python " + " ".join(sys.argv))
+  from lfa_jax import hardware
+  print("\n".join(hardware.header_lines()))
   for name in args.envs:
     options = {} if name == "toy" else {"frame_skip": args.frame_skip}
     rate, episodes = steps_per_second(name, args.seconds, args.seed, **options)

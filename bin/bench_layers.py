@@ -162,6 +162,8 @@ def main(argv=None):
     return _child(args)
 
   print("command: python " + " ".join(shlex.quote(a) for a in [sys.argv[0]] + (argv or sys.argv[1:])))
+  from lfa_jax import hardware
+  print("\n".join(hardware.header_lines()))
   import numpy as np
   for c in args.channels:
     times, loads = {}, []

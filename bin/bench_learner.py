@@ -3,6 +3,11 @@
 
   python bin/bench_learner.py                      # C = 1 and 3, all paths
   python bin/bench_learner.py --channels 1 --paths matmul-f32,matmul-bf16 --repeats 5
+  python bin/bench_learner.py --plan --config configs/takecover_cpu.py --set train.rep_every=100
+
+The first lines name the CPU, its bf16-relevant flags, and say so when bf16 is not native
+(then the bf16 paths are emulated). With --plan it runs the run-length planner of
+bin/plan.py (`lfa_jax.plan`) for --config instead of the path table.
 
 Prints ms per `representation_update` (batch 256 replay pairs + `--policy_batch`
 rollout samples for the policy term) per path with the ratio to the naive flax
@@ -21,6 +26,7 @@ import jax
 import numpy as np
 
 from lfa_jax import config as config_lib
+from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
 from lfa_jax import networks as nets
@@ -73,8 +79,20 @@ def main(argv=None):
   p.add_argument("--policy_batch", type=int, default=256)
   p.add_argument("--repeats", type=int, default=3)
   p.add_argument("--rep_every", type=int, default=100)
+  p.add_argument("--plan", action="store_true", help="plan --config's run on this machine (bin/plan.py)")
+  plan_args = p.add_argument_group("--plan")
+  plan_args.add_argument("--config", default="configs/takecover_cpu.py")
+  plan_args.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
+  plan_args.add_argument("--no_envs", action="store_true", help="skip the env measurements")
+  plan_args.add_argument("--eval_len", type=float, default=None, help="agent steps per evaluation episode")
   a = p.parse_args(argv)
+  if a.plan:
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+    import plan as plan_cli  # bin/plan.py
+    return plan_cli.run(a)
   print("command: python " + " ".join(sys.argv))
+  for line in hardware.header_lines():
+    print(line)
   print(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}")
   rng = np.random.default_rng(0)
   rows = []

@@ -135,6 +135,8 @@ def main(argv=None) -> int:
   config = make_config(a.config, a.steps, a.set)
   root = Path(a.workdir) / time.strftime("%Y%m%d-%H%M%S")
   import jax
+  from lfa_jax import hardware
+  print("\n".join(hardware.header_lines()))
   print(f"config {a.config} ({config.env_name}, {config.algo if config.algo != 'lfa' else config.variant}), {a.steps} steps per seed, seeds {seeds}, "
         f"backend {jax.default_backend()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; workdirs {root}",
         flush=True)
@@ -172,7 +174,8 @@ def main(argv=None) -> int:
           f"{pct(r['env'])} {pct(r['actor'])} {pct(r['learner']):>7s} {pct(other)}")
   if a.out:
     Path(a.out).write_text(json.dumps({"config": a.config, "steps": a.steps, "seeds": seeds, "overrides": a.set,
-                                       "backend": jax.default_backend(), "rows": rows}, indent=2))
+                                       "backend": jax.default_backend(), "machine": hardware.describe(),
+                                       "rows": rows}, indent=2))
   return 0
 
 

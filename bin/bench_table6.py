@@ -228,6 +228,8 @@ def _train_rate(config, algo: str, train_steps: int, sizes: dict) -> dict:
 
 def _child(args) -> None:
   import jax
+
+  from lfa_jax import hardware
   env, algo = args.child.split("/")
   sizes = _sizes(args)
   config = _config(env, algo, sizes, args.cpu_configs)
@@ -236,7 +238,7 @@ def _child(args) -> None:
   n = int(config.train.num_envs)
   row = {"env": env, "algo": algo, "params": counts["total"], "param_counts": counts,
          "act_ms_b1": 1e3 * timed(1, repeats), "act_ms_bN": 1e3 * timed(n, repeats), "num_envs": n,
-         "replay_bytes_at_capacity": replay_bytes, "backend": jax.default_backend()}
+         "replay_bytes_at_capacity": replay_bytes, "backend": jax.default_backend(), "machine": hardware.describe()}
   if algo == "sac_stack" and "rollout_len" not in sizes:
     # An iteration only sets SAC's logging granularity: make it ~64 updates, not num_envs x 256 of them.
     config.train.rollout_len = max(1, 64 * int(config.sac.update_every) // n)
@@ -375,6 +377,7 @@ def main() -> int:
   if not rows:
     return 1
   backend = rows[0]["backend"]
+  print(f"measured on: {rows[0].get('machine', '(machine not recorded)')}")
   print(f"Table 6 ({'SMOKE SIZES: numbers are meaningless' if args.smoke else 'configured sizes'}; backend {backend}; "
         f"load average {os.getloadavg()[0]:.2f})")
   print(_table(rows))

@@ -10,10 +10,12 @@ acting function
 
 with prev_action / action f32[n, A] (continuous) or int32[n] (discrete). The
 actor calls it with fixed shapes only (n = N / env_groups), passes noise_scale
-as a float32 array, executes the returned action (continuous actions clipped to
-the Box bounds; the unclipped action is stored, since its logp is the one PPO
-needs) and feeds back prev_mu <- mu and prev_action <- action per env. At an
-episode start is_first is True, and the act_fn sets zhat = mu.
+as a float32 array and executes the returned action, continuous actions clipped
+to the Box bounds. Both are stored: `actions` as sampled (unclipped; its logp is
+the one PPO needs) and `env_actions` as executed (clipped), which is what the
+replay and the predictor see. It feeds back prev_mu <- mu and prev_action <- the
+executed action per env. At an episode start is_first is True, and the act_fn
+sets zhat = mu.
 
 Recurrent predictors (variant rnn_pred). With `carry_dim > 0` the actor also
 keeps a float32 carry [N, carry_dim] per env, calls
@@ -109,7 +111,8 @@ class Rollout(NamedTuple):
 
   Attributes:
     obs: u8[T, N, *obs_shape], observation at step t, before acting.
-    actions: f32[T, N, A] (unclipped) | int32[T, N], the action act_fn returned.
+    actions: f32[T, N, A] (unclipped) | int32[T, N], the action act_fn returned;
+      PPO's logp is of this one.
     rewards: f32[T, N].
     terminated: bool[T, N], transition t -> t+1 reached a terminal state.
     truncated: bool[T, N], the episode was cut after step t (time limit, or a
@@ -122,7 +125,7 @@ class Rollout(NamedTuple):
     zhat: f32[T, N, D], predicted latent fed to the policy at step t.
     final_values: f32[T, N], where truncated[t]: the value of the true final
       observation of the episode (act_fn on it with prev_mu = mu[t],
-      prev_action = actions[t], is_first False), or values[t] where crashed;
+      prev_action = env_actions[t], is_first False), or values[t] where crashed;
       0 elsewhere.
     last_value: f32[N], V of the observation after step T-1 (bootstrap).
     last_obs: u8[N, *obs_shape], that observation (obs[0] of the next rollout).
@@ -132,6 +135,11 @@ class Rollout(NamedTuple):
       (terminated or truncated, not crashed); 0 elsewhere.
     episode_length: int32[T, N], its length in steps; 0 where none ended.
     timing: ActorTiming.
+    env_actions: the action the env executed, like `actions` but continuous
+      ones clipped to the Box bounds; the replay and the predictor's
+      prev_action take this one.
+    noise_std: f32[T, N], the exploration noise std act_fn was called with
+      (0 for discrete actions, which take no noise).
   """
   obs: np.ndarray
   actions: np.ndarray
@@ -152,10 +160,18 @@ class Rollout(NamedTuple):
   episode_return: np.ndarray
   episode_length: np.ndarray
   timing: ActorTiming
+  env_actions: Optional[np.ndarray] = None  # always set by the Actor
+  noise_std: Optional[np.ndarray] = None  # always set by the Actor
 
   def episodes(self) -> List[Tuple[float, int]]:
     """(return, length) of each episode that finished in this rollout, in time order."""
     return finished_episodes(self)
+
+  def replay_inputs(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(obs, env_actions, is_first) for `ReplayBuffer.add`: the predictor learns the executed actions."""
+    if self.env_actions is None:
+      raise ValueError("this rollout has no env_actions; the replay needs the executed (clipped) actions")
+    return self.obs, self.env_actions, self.is_first
 
 
 class RandomRollout(NamedTuple):
@@ -239,6 +255,11 @@ def make_action_spec(space: gym.Space) -> ActionSpec:
     return ActionSpec(True, tuple(space.shape), np.dtype(np.float32),
                        low=space.low.astype(np.float32), high=space.high.astype(np.float32))
   raise TypeError(f"actions must be Discrete or a 1-d Box, got {space}")
+
+
+def executed_actions(spec: ActionSpec, action: np.ndarray) -> np.ndarray:
+  """The executed action in the stored form: continuous clipped to the bounds, discrete as is."""
+  return np.clip(action, spec.low, spec.high).astype(spec.dtype) if spec.continuous else action
 
 
 def to_env_actions(spec: ActionSpec, action: np.ndarray) -> np.ndarray:
@@ -443,6 +464,7 @@ class Actor:
     keys = _split_keys(key, T * G + G)
     obs = np.empty((T, N, *self.obs_shape), np.uint8)
     actions = np.empty((T, N, *spec.shape), spec.dtype)
+    env_actions = np.empty((T, N, *spec.shape), spec.dtype)
     rewards, logp, values, final_values = (np.zeros((T, N), np.float32) for _ in range(4))
     terminated, truncated, crashed, is_first = (np.zeros((T, N), bool) for _ in range(4))
     mu, zhat = np.empty((T, N, D), np.float32), np.empty((T, N, D), np.float32)
@@ -465,6 +487,7 @@ class Actor:
       if self.carry_dim:  # the carry after step t: used by step t+1 and by the bootstrap at step t
         self._carry[lo:hi] = out.carry
       action = np.asarray(out.action, spec.dtype)
+      env_actions[t, lo:hi] = executed_actions(spec, action)
       self.vec.step_async(to_env_actions(spec, action), lo, hi)
       actions[t, lo:hi], logp[t, lo:hi], values[t, lo:hi] = action, out.logp, out.value
       mu[t, lo:hi], zhat[t, lo:hi] = out.mu, out.zhat
@@ -480,11 +503,11 @@ class Actor:
       cut = res.truncated & ~res.terminated & ~res.crashed
       if cut.any():  # bootstrap from the true final observation
         tick = time.perf_counter()
-        out = self._act_fn(params, res.final_obs, mu[t, lo:hi], actions[t, lo:hi],
+        out = self._act_fn(params, res.final_obs, mu[t, lo:hi], env_actions[t, lo:hi],
                            np.zeros(hi - lo, bool), noise, keys[t * G + g], lo, hi)
         final_values[t, lo:hi][cut] = np.asarray(out.value)[cut]
         act_s += time.perf_counter() - tick
-      self._prev_mu[lo:hi], self._prev_action[lo:hi] = mu[t, lo:hi], actions[t, lo:hi]
+      self._prev_mu[lo:hi], self._prev_action[lo:hi] = mu[t, lo:hi], env_actions[t, lo:hi]
       ended = self._account(lo, hi, t, res, episode_return, episode_length)
       if t + 1 < T:
         obs[t + 1, lo:hi], is_first[t + 1, lo:hi] = res.obs, ended
@@ -520,7 +543,8 @@ class Actor:
     timing = _timing(wall, env_s, sim_s, act_s, 0.0, version, self.vec.num_restarts - restarts0)
     return Rollout(obs, actions, rewards, terminated, truncated, is_first, crashed, logp, values,
                    mu, zhat, final_values, last_value, self._obs.copy(), start_prev_mu,
-                   start_prev_action, episode_return, episode_length, timing)
+                   start_prev_action, episode_return, episode_length, timing, env_actions,
+                   np.full((T, N), noise if spec.continuous else 0.0, np.float32))
 
   def collect(self, params, noise_scale, key) -> Rollout:
     """Sync mode: one rollout of T steps of every env, all acted with `params`."""

@@ -37,21 +37,20 @@ def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequen
     for _ in range(max_steps):
       out = act_fn(params, obs, prev_mu, prev_action, is_first, zero, key, **carry)
       actions = np.asarray(out.action)
+      if not spec.action.discrete:  # the env, and the predictor's next prev_action, see it clipped
+        actions = np.clip(actions, spec.action.low, spec.action.high).astype(np.float32)
       if on_frame is not None and not done[0]:
         on_frame(0, obs[0], jax.tree_util.tree_map(lambda a: np.asarray(a)[0], out))
       for i, env in enumerate(envs):
         if done[i]:
           continue
-        a = actions[i]
-        if not spec.action.discrete:
-          a = np.clip(a, spec.action.low, spec.action.high)
-        o, r, term, trunc, _ = env.step(a)
+        o, r, term, trunc, _ = env.step(actions[i])
         returns[i] += r
         obs[i] = o
         done[i] = term or trunc
       if done.all():
         break
-      prev_mu, prev_action, is_first = out.mu, out.action, np.zeros(k, bool)
+      prev_mu, prev_action, is_first = out.mu, actions, np.zeros(k, bool)
       if spec.recurrent:
         carry = {"carry": out.carry}
     return returns

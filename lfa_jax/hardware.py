@@ -144,6 +144,17 @@ def describe(cpuinfo: Optional[str] = None, backend: Optional[str] = None) -> st
           f"{bf16}; jax backend {backend or default_backend()}")
 
 
+def header_lines(cpuinfo: Optional[str] = None, backend: Optional[str] = None) -> list:
+  """What a benchmark prints first: the machine, and a plain warning where bf16 is not native."""
+  cpuinfo = read_cpuinfo() if cpuinfo is None else cpuinfo
+  backend = backend or default_backend()
+  lines = [f"machine: {describe(cpuinfo, backend)}"]
+  if backend.lower() not in ACCELERATORS and native_bf16(cpu_flags(cpuinfo)) is False:
+    lines.append("note: this CPU has no native bf16 (no amx_bf16 / avx512_bf16): bf16 is emulated here and its "
+                 "timings are no guide to a bf16 CPU; compute_dtype 'auto' picks float32 on this machine")
+  return lines
+
+
 def _saved_dtype(workdir) -> Optional[str]:
   """The resolved dtype of a workdir that has checkpoints; None for a fresh one."""
   path, ckpts = Path(workdir) / "config.json", Path(workdir) / "checkpoints"

@@ -47,9 +47,11 @@ class TrainState:
 class Rollout(NamedTuple):
   """What ppo_update needs from a rollout, time-major [T, N].
 
-  x [T, N, X] policy inputs as acted; actions [T, N] or [T, N, A]; logp, values,
-  rewards, discounts [T, N]; last_value [N]. Rewards already include the bootstrap
-  gamma * V(final obs) at time-limit truncations; discounts are gamma * (1 - done).
+  x [T, N, X] policy inputs as acted; actions [T, N] or [T, N, A] as sampled (before
+  clipping); logp, values, rewards, discounts [T, N]; last_value [N]. Rewards already
+  include the bootstrap gamma * V(final obs) at time-limit truncations; discounts are
+  gamma * (1 - done). noise_std [T, N] is the exploration noise std each action was drawn
+  with (logp is under N(loc, std^2 + noise_std^2)); None means no noise.
   """
   x: jax.Array
   actions: jax.Array
@@ -58,6 +60,7 @@ class Rollout(NamedTuple):
   rewards: jax.Array
   discounts: jax.Array
   last_value: jax.Array
+  noise_std: Any = None
 
 
 class ActOutput(NamedTuple):
@@ -140,7 +143,7 @@ def _ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, 
     raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
   flat = jax.tree_util.tree_map(
       lambda a: a.reshape(size, *a.shape[2:]),
-      losses.PPOBatch(rollout.x, rollout.actions, rollout.logp, advantages, returns))
+      losses.PPOBatch(rollout.x, rollout.actions, rollout.logp, advantages, returns, rollout.noise_std))
 
   def minibatch_step(carry, mb):
     params, opt_state, ok_all = carry
@@ -197,7 +200,10 @@ def _act(params: nets.Params, obs, prev_mu, prev_action, is_first, noise_scale, 
 
   obs u8 [N, H, W, C]; prev_mu [N, D]; prev_action [N] or [N, A]; is_first bool [N];
   noise_scale f32 []. Continuous actions add N(0, noise_scale^2) exploration noise to the
-  policy's sample; logp is the policy's log-density of that executed (unclipped) action.
+  policy's sample N(loc, std^2), so the action is drawn from the behaviour distribution
+  N(loc, std^2 + noise_scale^2), and logp is that distribution's log-density of the
+  (unclipped) action; `ppo_loss` takes the new logp under the same noise. The deterministic
+  policy returns the mean and its logp under the policy alone.
 
   rnn_pred: `carry` [N, carry_dim] is the LSTM carry returned by the previous step. The
   LSTM reads (mu_{t-1}, a_{t-1}) from it and its estimate is zhat; at an episode start
@@ -224,7 +230,8 @@ def _act(params: nets.Params, obs, prev_mu, prev_action, is_first, noise_scale, 
     action = nets.sample(dist, k_sample)
     if not spec.action.discrete:
       action = action + noise_scale * jax.random.normal(k_noise, action.shape)
-  return ActOutput(action, nets.log_prob(dist, action), nets.value(params, x), mu, zhat,
+  noise = None if deterministic or spec.action.discrete else noise_scale
+  return ActOutput(action, nets.log_prob(dist, action, noise), nets.value(params, x), mu, zhat,
                    carry if spec.recurrent else None)
 
 

@@ -132,7 +132,11 @@ def gae(rewards: jax.Array, discounts: jax.Array, values: jax.Array, lam: float)
 
 
 class PPOBatch(NamedTuple):
-  """One minibatch of policy data. x [M, X] policy inputs; actions [M] or [M, A]; the rest [M]."""
+  """One minibatch of policy data. x [M, X] policy inputs; actions [M] or [M, A]; the rest [M].
+
+  noise_std [M]: the std of the exploration noise each continuous action was drawn with, so
+  that the old and the new logp are both under N(loc, std^2 + noise_std^2); None: no noise.
+  """
   x: jax.Array
   actions: jax.Array
   logp: jax.Array
@@ -142,10 +146,15 @@ class PPOBatch(NamedTuple):
 
 def ppo_loss(params: nets.Params, batch: PPOBatch, clip: float, value_coef: float, entropy_coef: float,
              normalize_advantages: bool = True, q_coef: float = 0.0):
-  """Clipped surrogate + value_coef * value MSE - entropy_coef * entropy (+ q_coef * Q MSE)."""
+  """Clipped surrogate + value_coef * value MSE - entropy_coef * entropy (+ q_coef * Q MSE).
+
+  The ratio compares behaviour distributions: the new logp is taken under the current policy
+  plus the exploration noise the action was drawn with (`batch.noise_std`), like the stored
+  logp. The entropy is the policy's own, without the noise.
+  """
   chex.assert_rank([batch.logp, batch.advantages, batch.returns], 1)
   dist = nets.policy(params, batch.x)
-  logp = nets.log_prob(dist, batch.actions)
+  logp = nets.log_prob(dist, batch.actions, batch.noise_std)
   adv = batch.advantages
   if normalize_advantages:
     adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
@@ -183,6 +192,7 @@ class RepBatch(NamedTuple):
   """Replay pairs for the representation loss: obs_t, obs_tp1 u8 [B, H, W, C]; actions [B] or [B, A]; mask [B]."""
   obs: jax.Array
   actions: jax.Array
+  noise_std: Any = None
   next_obs: jax.Array
   mask: jax.Array
 
@@ -241,10 +251,12 @@ def representation_loss(params: nets.Params, batch: RepBatch | SeqRepBatch, poli
     mu_p, _ = nets.encode(params, policy_batch.obs)
     x = nets.policy_input(params.spec, mu_p, jax.lax.stop_gradient(policy_batch.zhat))
     pol, pol_metrics = ppo_loss_from_config(
-        frozen, PPOBatch(x, policy_batch.actions, policy_batch.logp, policy_batch.advantages, policy_batch.returns),
+        frozen, PPOBatch(x, policy_batch.actions, policy_batch.logp, policy_batch.advantages, policy_batch.returns,
+                         policy_batch.noise_std),
         loss_cfg)
     total = total + loss_cfg["policy_coef"] * pol
     metrics["rep/policy_term"] = pol
     del pol_metrics
   metrics["rep/loss"] = total
   return total, metrics
+  noise_std: Any = None

@@ -302,13 +302,14 @@ class _SeedRun:
                                        cfg.loss.gamma)
     return learner_lib.Rollout(
         x=trainer._policy_x(spec, rollout.mu, rollout.zhat), actions=rollout.actions, logp=rollout.logp,
-        values=rollout.values, rewards=gae_in.rewards, discounts=gae_in.discounts, last_value=rollout.last_value)
+        values=rollout.values, rewards=gae_in.rewards, discounts=gae_in.discounts, last_value=rollout.last_value,
+        noise_std=rollout.noise_std)
 
   def rep_inputs(self, flat: dict, size: int):
     """One representation update's (replay batch, policy batch), drawn as `Trainer._learn` draws them."""
     t = self.config.train
     idx = self.rng.choice(size, t.policy_batch, replace=False)
-    pb = losses.PolicyObsBatch(*(flat[k][idx] for k in ("obs", "zhat", "actions", "logp", "adv", "ret")))
+    pb = losses.PolicyObsBatch(*(flat[k][idx] for k in ("obs", "zhat", "actions", "logp", "adv", "ret", "noise")))
     return self.replay_batch(), pb
 
   def close(self) -> None:
@@ -519,7 +520,7 @@ class MultiSeedTrainer:
       adv, ret = np.asarray(adv), np.asarray(ret)
       flat = lambda a: np.asarray(a).reshape(size, *np.shape(a)[2:])
       flats = [{"obs": flat(r.obs), "zhat": flat(r.zhat), "actions": flat(r.actions), "logp": flat(r.logp),
-                "adv": flat(adv[i]), "ret": flat(ret[i])} for i, r in enumerate(rollouts)]
+                "adv": flat(adv[i]), "ret": flat(ret[i]), "noise": flat(r.noise_std)} for i, r in enumerate(rollouts)]
       for _ in range(n_rep):
         batches, pbs = zip(*(run.rep_inputs(f, size) for run, f in zip(self.runs, flats)))
         self.states, rep_metrics = self.learner.representation_update(self.states, np_stack(batches), np_stack(pbs))
@@ -557,7 +558,7 @@ class MultiSeedTrainer:
         for run, params in zip(self.runs, self.per_seed_params()):
           rollouts.append(run.actor.collect(params, noise, run.actor_key(self.host["rollouts"])))
       for run, r in zip(self.runs, rollouts):
-        run.replay.add(r.obs, r.actions, r.is_first)
+        run.replay.add(*r.replay_inputs())  # the actions as executed (clipped)
       ms = self._learn(rollouts)
       size = int(np.prod(rollouts[0].rewards.shape))
       self.host["env_steps"] += size

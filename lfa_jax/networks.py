@@ -406,8 +406,10 @@ def sample(dist: PolicyDist, key: jax.Array) -> jax.Array:
   return dist.loc + jnp.exp(log_std) * jax.random.normal(key, dist.loc.shape)
 
 
-def log_prob(dist: PolicyDist, action: jax.Array) -> jax.Array:
-  """[B]."""
+def log_prob(dist: PolicyDist, action: jax.Array, noise_std: jax.Array | float | None = None) -> jax.Array:
+  """Log-density [B]. Continuous with `noise_std` (a scalar or [B]): that of N(loc, std^2 + noise_std^2),
+  the policy's sample plus N(0, noise_std^2) exploration noise. Discrete ignores `noise_std`.
+  """
   if dist.discrete:
     logp = jax.nn.log_softmax(dist.loc)
     return jnp.take_along_axis(logp, action[:, None].astype(jnp.int32), axis=-1)[:, 0]
@@ -435,6 +437,10 @@ def param_counts(params: Params) -> dict[str, int]:
   counts = {}
   for name in ("encoder", "decoder", "predictor", "actor", "critic", "q"):
     tree = getattr(params, name)
+  if noise_std is not None:
+    noise = jnp.asarray(noise_std, jnp.float32)
+    noise = noise[:, None] if noise.ndim == 1 else noise  # [B] -> [B, 1]
+    log_std = 0.5 * jnp.log(jnp.exp(2.0 * log_std) + noise ** 2)
     counts[name] = int(sum(np.size(x) for x in jax.tree_util.tree_leaves(tree))) if tree is not None else 0
   counts["total"] = sum(counts.values())
   return counts

@@ -296,7 +296,8 @@ class Trainer:
     gae_in = actor_lib.rollout_targets(rollout._replace(rewards=rollout.rewards * scale), cfg.loss.gamma)
     ro = learner_lib.Rollout(
         x=_policy_x(self.spec, rollout.mu, rollout.zhat), actions=rollout.actions, logp=rollout.logp,
-        values=rollout.values, rewards=gae_in.rewards, discounts=gae_in.discounts, last_value=rollout.last_value)
+        values=rollout.values, rewards=gae_in.rewards, discounts=gae_in.discounts, last_value=rollout.last_value,
+        noise_std=rollout.noise_std)
     tick = time.perf_counter()
     self.state, ppo_metrics, (adv, ret) = self.learner.ppo_update(self.state, ro)
     jax.block_until_ready(ppo_metrics)
@@ -309,10 +310,10 @@ class Trainer:
     if n_rep:
       flat = lambda a: np.asarray(a).reshape(size, *np.shape(a)[2:])
       obs, zhat, actions, logp = flat(rollout.obs), flat(rollout.zhat), flat(rollout.actions), flat(rollout.logp)
-      adv, ret = flat(adv), flat(ret)
+      adv, ret, noise = flat(adv), flat(ret), flat(rollout.noise_std)
       for _ in range(n_rep):
         idx = self.rng.choice(size, cfg.train.policy_batch, replace=False)
-        pb = losses.PolicyObsBatch(obs[idx], zhat[idx], actions[idx], logp[idx], adv[idx], ret[idx])
+        pb = losses.PolicyObsBatch(obs[idx], zhat[idx], actions[idx], logp[idx], adv[idx], ret[idx], noise[idx])
         self.state, rep_metrics = self.learner.representation_update(self.state, self._replay_batch(), pb)
       jax.block_until_ready(rep_metrics)
     rep_s = time.perf_counter() - tick
@@ -340,7 +341,7 @@ class Trainer:
         rollout = self.actor.get()
       else:
         rollout = self.actor.collect(self.state.params, self._noise(), self._actor_key())
-      self.replay.add(rollout.obs, rollout.actions, rollout.is_first)
+      self.replay.add(*rollout.replay_inputs())  # the actions as executed (clipped)
       m = self._learn(rollout)
       size = int(np.prod(rollout.rewards.shape))
       self.host["env_steps"] += size

@@ -22,12 +22,13 @@ from lfa_jax.vector import CountingEnv, VectorEnv
 D = 4  # latent width of the stand-in act_fn
 
 
-def make_act_fn(num_actions: int = 3, continuous: bool = False):
+def make_act_fn(num_actions: int = 3, continuous: bool = False, clip_prev: bool = True):
   """A jitted stand-in: mu reads the frame, zhat follows the contract, V = bias + slope * t.
 
   mu = [t, episode, env, last action]; zhat = mu at is_first, else
   [prev_mu.t + 1, prev_mu.episode, prev_mu.env, prev_action], which equals mu
-  exactly when prev_mu / prev_action were fed back right.
+  exactly when prev_mu / prev_action were fed back right. With clip_prev=False a
+  continuous prev_action is read as given, so zhat = mu only if it was fed back clipped.
   """
 
   @jax.jit
@@ -36,7 +37,8 @@ def make_act_fn(num_actions: int = 3, continuous: bool = False):
     env, ep, t, last = obs.reshape(n, -1)[:, :4].astype(jnp.float32).T
     mu = jnp.stack([t, ep, env, last], -1)
     if continuous:
-      prev_a = jnp.round(100 * (jnp.clip(prev_action[:, 0], -1, 1) + 1))
+      prev = jnp.clip(prev_action[:, 0], -1, 1) if clip_prev else prev_action[:, 0]
+      prev_a = jnp.round(100 * (prev + 1))
       eps = jax.random.normal(key, (n, num_actions))
       action = 3.0 * noise_scale * eps  # often outside [-1, 1]
       logp = jnp.sum(-0.5 * eps**2 - jnp.log(3.0 * noise_scale) - 0.5 * jnp.log(2 * jnp.pi), -1)
@@ -183,11 +185,36 @@ def test_continuous_actions_are_clipped_for_the_env_and_stored_unclipped():
   fns = env_fns([6, 6], continuous=True, num_actions=3)
   with Actor(fns, make_act_fn(3, continuous=True), rollout_len=10, num_workers=0, latent_dim=D) as actor:
     r = actor.collect(PARAMS, 1.0, jax.random.key(2))
-  chex.assert_shape([r.actions], (10, 2, 3))
+  chex.assert_shape([r.actions, r.env_actions], (10, 2, 3))
   assert r.actions.dtype == np.float32 and np.abs(r.actions).max() > 1.0
   executed = np.round(100 * (np.clip(r.actions[..., 0], -1, 1) + 1)).astype(int)
   check_transitions(r, executed)
   np.testing.assert_array_equal(r.zhat, r.mu)
+  np.testing.assert_array_equal(r.env_actions, np.clip(r.actions, -1, 1))
+  np.testing.assert_array_equal(r.noise_std, np.full((10, 2), 1.0, np.float32))
+
+
+def test_predictor_and_replay_see_the_executed_actions():
+  """prev_action fed back and the replay's actions are the clipped ones; PPO keeps the unclipped."""
+  fns = env_fns([6, 6], continuous=True, num_actions=3)
+  act_fn = make_act_fn(3, continuous=True, clip_prev=False)
+  with Actor(fns, act_fn, rollout_len=10, num_workers=0, latent_dim=D) as actor:
+    r = actor.collect(PARAMS, 1.0, jax.random.key(2))
+  assert np.abs(r.actions).max() > 1.0 and np.abs(r.env_actions).max() <= 1.0
+  np.testing.assert_array_equal(r.zhat, r.mu)  # zhat read the clipped prev_action
+  replay = ReplayBuffer(100)
+  replay.add(*r.replay_inputs())
+  _, stored, _ = replay.sample(np.random.default_rng(0), 64)
+  assert np.abs(stored).max() <= 1.0
+  seen = {tuple(a) for a in r.env_actions.reshape(-1, 3)}
+  assert all(tuple(a) in seen for a in stored)
+
+
+def test_discrete_rollout_has_env_actions_and_no_noise():
+  with Actor(env_fns([3, 4]), ACT_FN, rollout_len=5, num_workers=0, env_groups=1, latent_dim=D) as actor:
+    r = actor.collect(PARAMS, 0.3, jax.random.key(0))
+  np.testing.assert_array_equal(r.env_actions, r.actions)
+  np.testing.assert_array_equal(r.noise_std, 0.0)
 
 
 def test_worker_killed_mid_rollout_is_restarted_and_labelled(caplog):

@@ -294,6 +294,22 @@ def test_ppo_loss_gradients_reach_every_conv_layer():
     assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree_util.tree_leaves(enc[name])), name
 
 
+def test_ppo_stack_logp_is_under_the_noisy_behaviour_and_the_loss_matches_it():
+  """Continuous ppo_stack: logp is N(loc, std^2 + noise^2)'s, and the loss given the noise has ratio 1."""
+  c = _config("ppo_stack")
+  params = ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, CONTINUOUS, c))
+  rng = np.random.default_rng(0)
+  b, noise = 16, 0.4
+  stacks = rng.integers(0, 256, (b, *STACK)).astype(np.uint8)
+  out = ppo_stack.act(params, stacks, jnp.float32(noise), jax.random.PRNGKey(1))
+  dist = nets.policy(params, ppo_stack.features(params, stacks))
+  chex.assert_trees_all_close(out.logp, nets.log_prob(dist, out.action, noise), atol=1e-5, rtol=1e-5)
+  batch = ppo_stack.StackPPOBatch(stacks, out.action, out.logp, rng.normal(size=b).astype(np.float32),
+                                  rng.normal(size=b).astype(np.float32), np.full(b, noise, np.float32))
+  _, m = ppo_stack.stack_ppo_loss(params, batch, c.loss)
+  assert abs(float(m["ppo/approx_kl"])) < 1e-6 and float(m["ppo/clip_frac"]) == 0.0
+
+
 def test_ppo_update_is_one_jit_and_learns_a_fixed_batch():
   c = _config("ppo_stack")
   c.train.minibatch = 8

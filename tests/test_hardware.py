@@ -116,7 +116,8 @@ def test_trainer_writes_the_resolved_dtype_and_a_resumed_run_keeps_it(fake_cpu, 
 
   c = config_lib.load_config_file("smoke")
   c.net.compute_dtype = "auto"
-  c.train.total_steps = c.train.pretrain_steps = 512  # Stage 1 only, briefly
+  c.train.pretrain_steps, c.train.total_steps = 512, 1024  # one Stage 2 rollout
+  c.eval.episodes = 2
   c.train.pretrain_epochs = 1
   c.log.checkpoint_every = 512
   wd = tmp_path / "run"
@@ -135,3 +136,10 @@ def test_trainer_writes_the_resolved_dtype_and_a_resumed_run_keeps_it(fake_cpu, 
     t.checkpointer.close()
   saved = json.loads((wd / "config.json").read_text())
   assert saved["net"]["compute_dtype"] == "float32" and "Platinum 8480+" in saved["log"]["machine"]
+
+
+def test_benchmark_header_warns_only_without_native_bf16():
+  plain = hardware.header_lines(XEON_NO_BF16, backend="cpu")
+  assert plain[0].startswith("machine: Intel(R) Xeon(R) CPU @ 2.00GHz") and "no native bf16" in plain[1]
+  assert len(hardware.header_lines(XEON_AMX, backend="cpu")) == 1
+  assert len(hardware.header_lines(XEON_NO_BF16, backend="gpu")) == 1

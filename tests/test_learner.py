@@ -265,8 +265,9 @@ def test_act_outputs(learners, small_params, batches, action_specs, kind):
   chex.assert_trees_all_close(out.zhat[~first], zhat[~first], atol=1e-5, rtol=1e-5)
   x = nets.policy_input(params.spec, out.mu, out.zhat)
   dist = nets.policy(params, x)
-  # logp is the policy's log-density of the action actually returned (noise included).
-  chex.assert_trees_all_close(out.logp, nets.log_prob(dist, out.action), atol=1e-4, rtol=1e-4)
+  # logp is the behaviour distribution's log-density of the action returned: policy + noise.
+  noise = None if spec.discrete else inputs["noise_scale"]
+  chex.assert_trees_all_close(out.logp, nets.log_prob(dist, out.action, noise), atol=1e-4, rtol=1e-4)
   chex.assert_trees_all_close(out.value, nets.value(params, x), atol=1e-5, rtol=1e-5)
   greedy = learners[kind].act_deterministic(params, **inputs)
   if spec.discrete:
@@ -285,6 +286,65 @@ def test_act_noise_is_additive(learners, small_params, batches, action_specs):
   step = actions[0.25] - actions[0.0]
   assert float(jnp.max(jnp.abs(step))) > 1e-3
   chex.assert_trees_all_close(actions[0.5] - actions[0.0], 2.0 * step, atol=1e-5, rtol=1e-4)
+
+
+def _same_state_inputs(batches, spec, m: int, noise: float):
+  """act inputs of m copies of one (obs, prev_mu, prev_action), so every row has the same loc and std."""
+  one = act_inputs(batches, spec, 0)
+  rep = lambda a: np.repeat(np.asarray(a)[1:2], m, axis=0)
+  return dict(obs=rep(one["obs"]), prev_mu=rep(one["prev_mu"]), prev_action=rep(one["prev_action"]),
+              is_first=np.zeros(m, bool), noise_scale=jnp.float32(noise), key=jax.random.PRNGKey(7))
+
+
+def test_act_logp_is_the_density_of_the_executed_actions(learners, small_params, batches, action_specs):
+  """Monte Carlo: the stored logp matches the density of many executed actions drawn from one state.
+
+  The executed actions of one state are N(loc, std^2 + noise^2); a Gaussian fit to 100k of them and
+  a histogram of them both agree with exp(logp), and the policy-only density (noise left out) does not.
+  """
+  spec, params = action_specs["continuous"], small_params["continuous"]
+  m, noise = 100_000, 0.5
+  out = learners["continuous"].act(params, **_same_state_inputs(batches, spec, m, noise))
+  a, logp = np.asarray(out.action, np.float64), np.asarray(out.logp, np.float64)
+  std = float(np.exp(params.actor["log_std"][0]))  # init_log_std, the same for both dimensions
+  np.testing.assert_allclose(a.std(0), np.sqrt(std ** 2 + noise ** 2), rtol=0.02)
+  # Gaussian fit of the executed actions (independent dimensions).
+  mean, var = a.mean(0), a.var(0)
+  fit = np.sum(-0.5 * (a - mean) ** 2 / var - 0.5 * np.log(2 * np.pi * var), axis=-1)
+  assert np.mean(np.abs(fit - logp)) < 0.01 and np.quantile(np.abs(fit - logp), 0.99) < 0.03
+  # Histogram: a bin's mass over its area is 1 / E[1 / density] over the samples in it.
+  edges = [np.linspace(mean[d] - 1.5 * np.sqrt(var[d]), mean[d] + 1.5 * np.sqrt(var[d]), 7) for d in range(2)]
+  counts, _, _ = np.histogram2d(a[:, 0], a[:, 1], bins=edges)
+  area = np.diff(edges[0])[0] * np.diff(edges[1])[0]
+  ix, iy = np.digitize(a[:, 0], edges[0]) - 1, np.digitize(a[:, 1], edges[1]) - 1
+  inside = (ix >= 0) & (ix < 6) & (iy >= 0) & (iy < 6)
+  inv_density = np.zeros((6, 6))
+  np.add.at(inv_density, (ix[inside], iy[inside]), np.exp(-logp[inside]))
+  populated = counts >= 2000
+  ratio = (counts / (m * area))[populated] * (inv_density[populated] / counts[populated])
+  assert populated.sum() >= 12
+  np.testing.assert_allclose(ratio, 1.0, atol=0.06)
+  # The policy-only density, which ignores the noise, is off by far more.
+  dist = nets.policy(params, nets.policy_input(params.spec, out.mu, out.zhat))
+  policy_only = np.asarray(nets.log_prob(dist, out.action))
+  assert np.mean(np.abs(policy_only - fit)) > 0.3
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_ppo_ratio_is_one_on_the_acting_params(learners, small_params, batches, action_specs, kind):
+  """The PPO loss, given each sample's noise, scores the stored actions as the acting policy did: ratio 1."""
+  spec, params = action_specs[kind], small_params[kind]
+  inputs = act_inputs(batches, spec, 0)
+  out = learners[kind].act(params, **dict(inputs, noise_scale=jnp.float32(0.4)))
+  n = out.logp.shape[0]
+  x = nets.policy_input(params.spec, out.mu, out.zhat)
+  noise_std = np.full(n, 0.0 if spec.discrete else 0.4, np.float32)
+  batch = losses.PPOBatch(x, out.action, out.logp, batches.normal(n), batches.normal(n), noise_std)
+  _, metrics = losses.ppo_loss(params, batch, clip=0.2, value_coef=0.5, entropy_coef=0.0)
+  assert abs(float(metrics["ppo/approx_kl"])) < 1e-6 and float(metrics["ppo/clip_frac"]) == 0.0
+  if not spec.discrete:  # without the noise the ratio refers to another distribution
+    _, wrong = losses.ppo_loss(params, batch._replace(noise_std=None), clip=0.2, value_coef=0.5, entropy_coef=0.0)
+    assert float(wrong["ppo/approx_kl"]) > 0.01
 
 
 def test_noise_scale_schedule():

@@ -11,7 +11,9 @@ clip 0.2, value 0.5, entropy 0.01, GAE 0.99 / 0.95, 10 epochs, minibatch 64, one
 AdamW(3e-4, 0.9, 0.999, wd 1e-5) with global-norm clipping 1.0 over all params,
 rewards scaled by loss.reward_scale inside the learner. Continuous actions get
 the same exploration noise as LFA (train.noise_start -> noise_end, linear),
-added to the policy's sample; logp is that of the executed (unclipped) action.
+added to the policy's sample; as in LFA, logp is the density of that (unclipped)
+action under the behaviour distribution N(loc, std^2 + noise^2), and the PPO loss
+takes the new logp under the same noise (stored per sample).
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ class StackRollout(NamedTuple):
   """Time-major [T, N]: obs u8[T, N, H, W, kC]; actions [T, N] | [T, N, A]; the rest f32 [T, N]; last_value [N].
 
   rewards include the bootstrap gamma * V(final stack) at truncations (already scaled);
-  discounts are gamma * (1 - done).
+  discounts are gamma * (1 - done). noise_std [T, N]: the exploration noise std of each
+  action (see `losses.PPOBatch`); None: no noise.
   """
   obs: jax.Array
   actions: jax.Array
@@ -57,6 +60,7 @@ class StackRollout(NamedTuple):
   rewards: jax.Array
   discounts: jax.Array
   last_value: jax.Array
+  noise_std: Any = None
 
 
 class ActOut(NamedTuple):
@@ -119,13 +123,15 @@ class StackPPOBatch(NamedTuple):
   logp: jax.Array
   advantages: jax.Array
   returns: jax.Array
+  noise_std: Any = None
 
 
 def stack_ppo_loss(params: nets.Params, batch: StackPPOBatch, loss_cfg: Mapping[str, Any]):
   """losses.ppo_loss with the policy input computed from the stacks by the (trained) encoder."""
   x = features(params, batch.obs)
   return losses.ppo_loss_from_config(
-      params, losses.PPOBatch(x, batch.actions, batch.logp, batch.advantages, batch.returns), loss_cfg)
+      params, losses.PPOBatch(x, batch.actions, batch.logp, batch.advantages, batch.returns, batch.noise_std),
+      loss_cfg)
 
 
 def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
@@ -139,7 +145,8 @@ def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, d
   if size % minibatch:
     raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
   flat = jax.tree_util.tree_map(lambda a: a.reshape(size, *a.shape[2:]),
-                                StackPPOBatch(rollout.obs, rollout.actions, rollout.logp, advantages, returns))
+                                StackPPOBatch(rollout.obs, rollout.actions, rollout.logp, advantages, returns,
+                                              rollout.noise_std))
 
   def minibatch_step(carry, idx):
     params, opt_state, bad = carry
@@ -186,7 +193,8 @@ def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> Act
     action = nets.sample(dist, k_sample)
     if not dist.discrete:
       action = action + noise_scale * jax.random.normal(k_noise, action.shape)
-  return ActOut(action, nets.log_prob(dist, action), nets.value(params, x))
+  noise = None if deterministic or dist.discrete else noise_scale  # logp under the behaviour distribution
+  return ActOut(action, nets.log_prob(dist, action, noise), nets.value(params, x))
 
 
 act = jax.jit(functools.partial(_act, deterministic=False))
@@ -243,7 +251,8 @@ class Trainer(common.StackTrainer):
       discounts[t] = gamma * (1.0 - (res.terminated | res.truncated | res.crashed))
     key, k_last = jax.random.split(key)
     last_value = np.asarray(act(params, self.stacks, noise, k_last).value)
-    return StackRollout(obs, actions, logp, values, rewards, discounts, last_value)
+    noise_std = np.full((t_len, n), 0.0 if spec.discrete else noise, np.float32)
+    return StackRollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std)
 
   def iteration(self):
     tick = time.perf_counter()
