@@ -1,0 +1,269 @@
+"""Run-length planner: measures a config's learner and actor calls here, then sums them over its schedule.
+
+`measure(config)` times, on this machine and at the config's sizes: one `pretrain_step`
+(train.rep_batch pairs), one `representation_update` (rep_batch pairs + train.policy_batch
+rollout samples), one `ppo_update` on a num_envs x rollout_len rollout, one acting call at
+num_envs (and at eval.episodes), and, with the config's envs, a random-policy chunk and a
+policy rollout through the real `Actor`. `estimate(config, timings)` turns them into the
+expected wall-clock of the trainer's schedule:
+
+  Stage 1  collection: pretrain_steps random steps;
+           pre-training: pretrain_epochs x (pairs // rep_batch) pretrain steps.
+  Stage 2  rollouts: ceil((total_steps - pretrain_steps) / rollout size), each collected
+           (env steps and acting, as the Actor overlaps them) then one ppo_update;
+           representation updates: one every rep_every env steps (none for fixedrep);
+           evaluations: eval.episodes episodes every eval.every steps, at an assumed length.
+
+Not included: XLA compiles (tens of seconds once per run), checkpoints, process start-up.
+Timings are medians after a warm-up call; on a shared machine they are noisy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Optional
+
+import jax
+import numpy as np
+
+from lfa_jax import hardware
+from lfa_jax import learner as learner_lib
+from lfa_jax import losses
+from lfa_jax import networks as nets
+
+
+@dataclasses.dataclass
+class Timings:
+  """Measured costs, in milliseconds (ms) or seconds (s) per call."""
+  pretrain_ms: float
+  rep_ms: float
+  ppo_ms: float
+  act_ms: float  # one acting call at train.num_envs
+  act_eval_ms: float  # one deterministic acting call at eval.episodes
+  random_chunk_s: Optional[float] = None  # num_envs x rollout_len random-policy steps through the Actor
+  rollout_s: Optional[float] = None  # one policy rollout (env steps + acting) through the Actor
+  env_step_ms: Optional[float] = None  # one env.step inside the simulator, per env
+  random_episode_len: Optional[float] = None  # mean agent steps of a random-policy episode
+  env_note: str = ""  # why the env timings are missing, when they are
+  machine: str = ""
+  compute_dtype: str = ""
+
+
+def _median_s(fn, repeats: int) -> float:
+  fn()  # compile + warm up
+  times = []
+  for _ in range(max(1, repeats)):
+    tick = time.perf_counter()
+    fn()
+    times.append(time.perf_counter() - tick)
+  return float(np.median(times))
+
+
+def _actions(rng, spec: nets.ActionSpec, shape) -> np.ndarray:
+  if spec.discrete:
+    return rng.integers(0, spec.size, shape).astype(np.int32)
+  return rng.uniform(-1, 1, (*shape, spec.size)).astype(np.float32)
+
+
+def _obs_and_action(config) -> tuple:
+  from lfa_jax import envs as envs_lib
+  from lfa_jax import trainer
+  info = envs_lib.env_info(config.env_name, **trainer.env_options(config))
+  if info.discrete:
+    return info.obs_shape, nets.ActionSpec("discrete", info.action_dim)
+  return info.obs_shape, nets.ActionSpec("continuous", info.action_dim, (-1.0,) * info.action_dim,
+                                         (1.0,) * info.action_dim)
+
+
+def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
+  """Times the config's calls on this machine (see the module docstring); `log` gets progress lines."""
+  if config.get("algo", "lfa") != "lfa":
+    raise ValueError(f"the planner plans LFA runs; config.algo is {config.algo!r}")
+  if config.variant == "rnn_pred":
+    raise ValueError("the planner measures the pair variants (joint, nodp, fixedrep); rnn_pred trains on "
+                     "sequences and is not covered")
+  config = hardware.resolve_config(config)
+  t = config.train
+  obs_shape, aspec = _obs_and_action(config)
+  params = nets.init(jax.random.PRNGKey(0), obs_shape, aspec, config)
+  spec = params.spec
+  learner = learner_lib.Learner(config)
+  box = {"s": learner_lib.init_state(jax.random.PRNGKey(1), params, config)}
+  rng = np.random.default_rng(0)
+  B, P, D = int(t.rep_batch), int(t.policy_batch), spec.latent_dim
+  frames = lambda n: rng.integers(0, 256, (n, *obs_shape), dtype=np.uint8)
+  rep = losses.RepBatch(frames(B), _actions(rng, aspec, (B,)), frames(B), np.ones(B, np.float32))
+  pol = losses.PolicyObsBatch(frames(P), rng.normal(size=(P, D)).astype(np.float32), _actions(rng, aspec, (P,)),
+                              np.full(P, -0.69, np.float32), rng.normal(size=P).astype(np.float32),
+                              rng.normal(size=P).astype(np.float32))
+
+  def run(step, *args):
+    box["s"], m, *_ = step(box["s"], *args)
+    jax.block_until_ready(m)
+
+  pretrain_s = _median_s(functools.partial(run, learner.pretrain_step, rep), repeats)
+  log(f"  pretrain_step, batch {B}: {1000 * pretrain_s:.1f} ms")
+  rep_s = _median_s(functools.partial(run, learner.representation_update, rep, pol), repeats)
+  log(f"  representation_update, batch {B} + policy batch {P}: {1000 * rep_s:.1f} ms")
+  T, N = int(t.rollout_len), int(t.num_envs)
+  ro = learner_lib.Rollout(
+      x=rng.normal(size=(T, N, spec.policy_input_dim)).astype(np.float32), actions=_actions(rng, aspec, (T, N)),
+      logp=np.full((T, N), -0.69, np.float32), values=rng.normal(size=(T, N)).astype(np.float32),
+      rewards=np.ones((T, N), np.float32), discounts=np.full((T, N), float(config.loss.gamma), np.float32),
+      last_value=np.zeros(N, np.float32))
+  ppo_s = _median_s(functools.partial(run, learner.ppo_update, ro), repeats)
+  log(f"  ppo_update, {T} x {N} rollout, {t.ppo_epochs} epochs x minibatch {t.minibatch}: {1000 * ppo_s:.1f} ms")
+  params = box["s"].params
+
+  def act_ms(fn, n, noise):
+    obs, prev_mu, prev_a = frames(n), np.zeros((n, D), np.float32), _actions(rng, aspec, (n,))
+    first, key = np.zeros(n, bool), jax.random.PRNGKey(0)
+    return 1000 * _median_s(lambda: jax.block_until_ready(fn(params, obs, prev_mu, prev_a, first, np.float32(noise), key)),
+                            max(repeats, 10))
+
+  act = act_ms(learner.act, N, float(t.noise_start))
+  log(f"  act, batch {N}: {act:.2f} ms")
+  act_eval = act_ms(learner.act_deterministic, int(config.eval.episodes), 0.0)
+  log(f"  act (deterministic), batch {config.eval.episodes}: {act_eval:.2f} ms")
+  timings = Timings(1000 * pretrain_s, 1000 * rep_s, 1000 * ppo_s, act, act_eval,
+                    machine=config.log.machine, compute_dtype=config.net.compute_dtype)
+  if envs:
+    try:
+      _measure_envs(config, learner, params, timings, repeats)
+      log(f"  Actor: {T * N} random steps {timings.random_chunk_s:.2f} s, a policy rollout {timings.rollout_s:.2f} s, "
+          f"env.step {timings.env_step_ms:.3f} ms")
+    except Exception as e:  # no simulator here: plan without env stepping, and say so
+      timings.env_note = f"envs not measured ({type(e).__name__}: {e})"
+      log(f"  {timings.env_note}")
+  else:
+    timings.env_note = "envs not measured (--no_envs)"
+  return timings
+
+
+def _measure_envs(config, learner, params, timings: Timings, repeats: int) -> None:
+  from lfa_jax import actor as actor_lib
+  from lfa_jax import trainer
+  t = config.train
+  env_fn = trainer.make_env_fn(config)
+  env_fns = [functools.partial(env_fn, trainer.train_env_seed(config, i)) for i in range(t.num_envs)]
+  size = int(t.num_envs * t.rollout_len)
+  with actor_lib.Actor(env_fns, learner.act, int(t.rollout_len), num_workers=int(t.env_workers),
+                       seed=int(config.seed), mode="sync", latent_dim=int(config.net.latent_dim),
+                       carry_dim=nets.carry_dim(config)) as actor:
+    chunks = [actor.collect_random(size) for _ in range(max(2, repeats + 1))][1:]  # the first starts the envs
+    timings.random_chunk_s = float(np.median([float(c.timing.wall_s) for c in chunks]))
+    timings.env_step_ms = 1000 * float(np.median([float(c.timing.sim_s) / size for c in chunks]))
+    lengths = [n for c in chunks for _, n in c.episodes()]
+    timings.random_episode_len = float(np.mean(lengths)) if lengths else None
+    key = jax.random.PRNGKey(0)
+    noise = np.float32(t.noise_start)
+    walls = [float(actor.collect(params, noise, key).timing.wall_s) for _ in range(max(2, repeats + 1))][1:]
+    timings.rollout_s = float(np.median(walls))
+
+
+def _eval_points(config) -> int:
+  """Evaluations the trainer runs: each rollout that crosses a multiple of eval.every, and the last."""
+  t, every = config.train, int(config.eval.every)
+  size = int(t.num_envs * t.rollout_len)
+  step, last, count = int(t.pretrain_steps), int(t.pretrain_steps), 0
+  while step < t.total_steps:
+    step += size
+    if step // every > last // every or step >= t.total_steps:
+      count += 1
+      last = step
+  return count
+
+
+def estimate(config, timings: Timings, eval_len: Optional[float] = None) -> dict:
+  """Expected seconds of each part of the schedule (see the module docstring); pure arithmetic."""
+  t = config.train
+  size = int(t.num_envs * t.rollout_len)
+  pairs = max(0, min(int(t.pretrain_steps), int(t.replay_capacity)) - int(t.num_envs))
+  batches = pairs // int(t.rep_batch)
+  out = {"pretrain_batches_per_epoch": batches}
+  if timings.random_chunk_s is not None:
+    out["collect_s"] = t.pretrain_steps / size * timings.random_chunk_s
+  else:
+    out["collect_s"] = 0.0
+  out["pretrain_s"] = t.pretrain_epochs * batches * timings.pretrain_ms / 1000
+  out["stage1_s"] = out["collect_s"] + out["pretrain_s"]
+  steps2 = max(0, int(t.total_steps) - int(t.pretrain_steps))
+  rollouts = math.ceil(steps2 / size)
+  end = int(t.pretrain_steps) + rollouts * size
+  n_rep = 0 if config.variant == "fixedrep" else end // t.rep_every - t.pretrain_steps // t.rep_every
+  out.update(rollouts=rollouts, rep_updates=n_rep, stage2_steps=steps2)
+  out["act_s"] = rollouts * t.rollout_len * timings.act_ms / 1000
+  out["rollout_s"] = rollouts * timings.rollout_s if timings.rollout_s is not None else out["act_s"]
+  out["env_s"] = max(0.0, out["rollout_s"] - out["act_s"]) if timings.rollout_s is not None else 0.0
+  out["ppo_s"] = rollouts * timings.ppo_ms / 1000
+  out["rep_s"] = n_rep * timings.rep_ms / 1000
+  evals = _eval_points(config)
+  length = eval_len if eval_len is not None else (timings.random_episode_len or 0.0)
+  per_step_ms = timings.act_eval_ms + config.eval.episodes * (timings.env_step_ms or 0.0)
+  out.update(evals=evals, eval_len=length, eval_s=evals * length * per_step_ms / 1000)
+  out["stage2_s"] = out["rollout_s"] + out["ppo_s"] + out["rep_s"] + out["eval_s"]
+  out["stage2_steps_per_s"] = steps2 / out["stage2_s"] if out["stage2_s"] else float("nan")
+  out["total_s"] = out["stage1_s"] + out["stage2_s"]
+  return out
+
+
+def _parse_value(text: str):
+  import ast
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def apply_overrides(config, items):
+  """`config` with each 'group.key=value' of `items` set (values parsed as Python literals), validated."""
+  from lfa_jax import config as config_lib
+  for item in items:
+    key, sep, value = item.partition("=")
+    if not sep:
+      raise ValueError(f"--set takes key=value (e.g. train.rep_every=100), got {item!r}")
+    node = config
+    *groups, leaf = key.split(".")
+    for g in groups:
+      node = node[g]
+    node[leaf] = _parse_value(value)
+  return config_lib.validate(config)
+
+
+def _hms(seconds: float) -> str:
+  s = int(round(seconds))
+  return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def report(config, timings: Timings, est: dict) -> str:
+  """The plan as printed by bin/plan.py."""
+  t = config.train
+  size = t.num_envs * t.rollout_len
+  row = lambda name, s, note="": f"  {name:34s} {s:10.1f} s  {_hms(s):>10s}  {note}"
+  lines = [
+      f"net.compute_dtype {config.net.compute_dtype} -> {timings.compute_dtype}, conv_impl {config.net.conv_impl}, "
+      f"variant {config.variant}",
+      "",
+      f"Stage 1 ({t.pretrain_steps:,} random steps, {t.pretrain_epochs} epochs x {est['pretrain_batches_per_epoch']} "
+      f"batches of {t.rep_batch})",
+      row("collection", est["collect_s"], "" if timings.random_chunk_s is not None else timings.env_note),
+      row("pre-training", est["pretrain_s"], f"{timings.pretrain_ms:.0f} ms a step"),
+      row("Stage 1 total", est["stage1_s"]),
+      "",
+      f"Stage 2 ({est['stage2_steps']:,} steps: {est['rollouts']} rollouts of {size}, "
+      f"{est['rep_updates']} representation updates at rep_every {t.rep_every})",
+      row("rollouts (env + acting)", est["rollout_s"],
+          f"acting {est['act_s']:.0f} s at {timings.act_ms:.1f} ms a call" +
+          (f", env {est['env_s']:.0f} s" if timings.rollout_s is not None else f"; {timings.env_note}")),
+      row("ppo_update", est["ppo_s"], f"{timings.ppo_ms:.0f} ms a rollout"),
+      row("representation updates", est["rep_s"], f"{timings.rep_ms:.0f} ms each (policy batch {t.policy_batch})"),
+      row("evaluations", est["eval_s"], f"{est['evals']} x {config.eval.episodes} episodes at ~{est['eval_len']:.0f} "
+          f"steps (random-policy length unless --eval_len)"),
+      row("Stage 2 total", est["stage2_s"], f"{est['stage2_steps_per_s']:.1f} env steps/s"),
+      "",
+      row("run total", est["total_s"], "(compiles, checkpoints and start-up not included)"),
+  ]
+  return "\n".join(lines)

@@ -1,0 +1,52 @@
+"""The run-length planner's arithmetic over a config's schedule (no timing is measured or asserted)."""
+
+import pytest
+
+from lfa_jax import config as config_lib
+from lfa_jax import plan
+
+TIMINGS = plan.Timings(pretrain_ms=100.0, rep_ms=1000.0, ppo_ms=300.0, act_ms=2.0, act_eval_ms=1.0,
+                       random_chunk_s=1.0, rollout_s=2.0, env_step_ms=0.25, random_episode_len=100.0)
+
+
+def _cpu_config(*overrides):
+  return plan.apply_overrides(config_lib.load_config_file("takecover_cpu"), list(overrides))
+
+
+def test_estimate_sums_the_takecover_cpu_schedule():
+  c = _cpu_config()
+  est = plan.estimate(c, TIMINGS)
+  # Stage 1: 10k random steps in chunks of 8 x 256; 3 epochs over 9,992 pairs in batches of 256.
+  assert est["collect_s"] == pytest.approx(10_000 / 2048 * 1.0)
+  assert est["pretrain_batches_per_epoch"] == 39
+  assert est["pretrain_s"] == pytest.approx(3 * 39 * 0.1)
+  # Stage 2: 93 rollouts take the run from 10,000 to 200,464 steps; one update every 400 steps.
+  assert (est["rollouts"], est["rep_updates"]) == (93, 200_464 // 400 - 10_000 // 400)
+  assert est["rep_s"] == pytest.approx(476 * 1.0)
+  assert est["ppo_s"] == pytest.approx(93 * 0.3)
+  assert est["rollout_s"] == pytest.approx(93 * 2.0)
+  assert est["act_s"] == pytest.approx(93 * 256 * 0.002)
+  # Evaluations at 20k, 30k, ..., 200k (the last rollout crosses 200k and ends the run): 19.
+  assert est["evals"] == 19
+  assert est["eval_s"] == pytest.approx(19 * 100 * (1.0 + 10 * 0.25) / 1000)
+  assert est["stage2_s"] == pytest.approx(est["rollout_s"] + est["ppo_s"] + est["rep_s"] + est["eval_s"])
+  assert est["total_s"] == pytest.approx(est["stage1_s"] + est["stage2_s"])
+  text = plan.report(c, TIMINGS, est)
+  assert "Stage 1 total" in text and "Stage 2 total" in text and "476 representation updates" in text
+
+
+def test_overrides_change_the_cadence_and_fixedrep_has_no_updates():
+  assert plan.estimate(_cpu_config("train.rep_every=100"), TIMINGS)["rep_updates"] == 200_464 // 100 - 100
+  assert plan.estimate(_cpu_config("variant='fixedrep'"), TIMINGS)["rep_s"] == 0.0
+  with pytest.raises(KeyError, match="unknown config key"):
+    _cpu_config("train.rep_evry=100")
+  with pytest.raises(ValueError, match="key=value"):
+    _cpu_config("train.rep_every")
+
+
+def test_without_env_timings_rollouts_are_acting_only():
+  t = plan.Timings(100.0, 1000.0, 300.0, 2.0, 1.0, env_note="envs not measured (--no_envs)")
+  est = plan.estimate(_cpu_config(), t, eval_len=500)
+  assert est["rollout_s"] == est["act_s"] and est["env_s"] == 0.0 and est["collect_s"] == 0.0
+  assert est["eval_s"] == pytest.approx(19 * 500 * 1.0 / 1000)
+  assert "envs not measured" in plan.report(_cpu_config(), t, est)
