@@ -60,6 +60,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.net.lstm_hidden = 256
   # Initial value of the Gaussian policy's state-independent log-std.
   c.net.init_log_std = -0.5
+  # Initial Gaussian policy mean per action dimension, before clipping (() = zeros; CarRacing: gas on, brake off).
+  c.net.init_action_mean = ()
 
   c.loss = ml_collections.ConfigDict()
   # Reconstruction likelihood on [0,1] pixels: 'bce' (Bernoulli) or 'mse' (Gaussian, unit variance up to scale).

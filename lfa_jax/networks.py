@@ -81,6 +81,7 @@ class NetSpec:
   use_predictor: bool = True
   q_head: bool = False
   init_log_std: float = -0.5
+  init_action_mean: tuple = ()  # initial Gaussian mean per action dimension (the actor's output bias); () = zeros
   recurrent: bool = False  # rnn_pred: the predictor is an LSTM stack
   lstm_hidden: int = 256
   lstm_layers: int = LSTM_LAYERS
@@ -164,22 +165,32 @@ class MLP(nn.Module):
   hidden: int
   out: int
   out_scale: float = 1.0
+  out_bias: tuple = ()  # initial bias of the output layer, one value per output; () = zeros
 
   @nn.compact
   def __call__(self, x):
     x = nn.relu(nn.Dense(self.hidden)(x))
     x = nn.relu(nn.Dense(self.hidden)(x))
-    return nn.Dense(self.out, kernel_init=nn.initializers.variance_scaling(self.out_scale, "fan_avg", "uniform"))(x)
+    bias = (lambda key, shape, dtype=jnp.float32: jnp.asarray(self.out_bias, dtype).reshape(shape)) \
+        if self.out_bias else nn.initializers.zeros_init()
+    return nn.Dense(self.out, kernel_init=nn.initializers.variance_scaling(self.out_scale, "fan_avg", "uniform"),
+                    bias_init=bias)(x)
 
 
 class Actor(nn.Module):
+  """Policy head: (loc [B, A], log_std [A]) for a Gaussian, (logits [B, n], 0) for a categorical.
+
+  The loc layer's kernel starts near 0 (scale 0.01), so the initial mean is `init_mean`
+  (zeros when empty) in every state.
+  """
   hidden: int
   action: ActionSpec
   init_log_std: float
+  init_mean: tuple = ()
 
   @nn.compact
   def __call__(self, x):
-    loc = MLP(self.hidden, self.action.size, out_scale=0.01)(x)
+    loc = MLP(self.hidden, self.action.size, out_scale=0.01, out_bias=self.init_mean)(x)
     if self.action.discrete:
       return loc, jnp.zeros((), jnp.float32)
     log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action.size,))
@@ -212,7 +223,7 @@ def _modules(spec: NetSpec):
       decoder=Decoder(spec.channels, spec.obs_shape[-1], side, spec.conv_impl, spec.dtype),
       predictor=(LSTMPredictor(spec.lstm_hidden, spec.lstm_layers, spec.latent_dim) if spec.recurrent
                  else MLP(spec.hidden, spec.latent_dim)),
-      actor=Actor(spec.hidden, spec.action, spec.init_log_std),
+      actor=Actor(spec.hidden, spec.action, spec.init_log_std, spec.init_action_mean),
       critic=MLP(spec.hidden, 1),
       q=MLP(spec.hidden, 1),
   )
@@ -245,9 +256,20 @@ def make_spec(obs_shape: Sequence[int], action_spec: ActionSpec | gym.Space, con
       use_predictor=config["variant"] != "nodp",
       q_head=bool(net["q_head"]),
       init_log_std=float(net["init_log_std"]),
+      init_action_mean=init_action_mean(net, action_spec),
       recurrent=config["variant"] == "rnn_pred",
       lstm_hidden=int(net["lstm_hidden"]),
   )
+
+
+def init_action_mean(net: Mapping[str, Any], action_spec: ActionSpec) -> tuple:
+  """`net.init_action_mean` checked against the action space: () or one float per continuous dimension."""
+  mean = tuple(float(v) for v in net.get("init_action_mean", ()))
+  if mean and (action_spec.discrete or len(mean) != action_spec.size):
+    raise ValueError(
+        f"net.init_action_mean {mean} must be empty or give one value per dimension of a continuous action; "
+        f"the action space is {action_spec.kind} of size {action_spec.size}")
+  return mean
 
 
 def carry_dim(config: Mapping[str, Any]) -> int:

@@ -391,3 +391,47 @@ def test_bad_config_values(small_obs_shape, make_config):
   cfg.variant = "dreamer"
   with pytest.raises(ValueError, match="variant"):
     nets.make_spec(small_obs_shape, nets.ActionSpec("discrete", 2), cfg)
+
+
+# ----------------------------------------------------------------------------- initial action mean
+
+
+def _carracing_policy(cfg, noise: float):
+  """Mean executed (clipped) action [3] and the fraction of steps with brake > 0 at init, by Monte Carlo."""
+  small = config_lib.default_config()
+  small.net.channels, small.net.latent_dim, small.net.hidden = (8, 16), 8, 32
+  small.net.init_action_mean = cfg.net.init_action_mean
+  small.net.init_log_std = cfg.net.init_log_std
+  action = FULL[3][1]
+  params = nets.init(jax.random.PRNGKey(0), (16, 16, 3), action, small)
+  x = jax.random.normal(jax.random.PRNGKey(1), (256, params.spec.policy_input_dim))
+  dist = nets.policy(params, x)
+  std = np.sqrt(np.exp(2 * np.asarray(dist.log_std)) + noise ** 2)
+  eps = np.random.default_rng(0).normal(size=(64, 256, 3))
+  executed = np.clip(np.asarray(dist.loc)[None] + std * eps, action.low, action.high)
+  return executed.reshape(-1, 3).mean(0), float((executed[..., 2] > 0).mean())
+
+
+def test_carracing_initial_policy_accelerates_more_than_it_brakes():
+  cfg = config_lib.load_config_file("carracing")
+  assert tuple(cfg.net.init_action_mean) == (0.0, 0.5, -1.0)
+  (steer, gas, brake), brake_on = _carracing_policy(cfg, noise=cfg.train.noise_start)
+  assert brake < 0.1 * gas and gas > 0.4 and brake_on < 0.1, (gas, brake, brake_on)
+  assert abs(steer) < 0.05
+  # Without the bias the two pedals start equal: the car brakes as often as it accelerates.
+  (_, gas0, brake0), brake_on0 = _carracing_policy(config_lib.default_config(), noise=cfg.train.noise_start)
+  assert abs(gas0 - brake0) < 0.02 and brake_on0 > 0.45
+
+
+def test_init_action_mean_sets_the_actor_bias_and_is_checked():
+  cfg = config_lib.default_config()
+  cfg.net.channels, cfg.net.latent_dim, cfg.net.hidden = (8, 16), 8, 32
+  cfg.net.init_action_mean = (0.0, 0.5, -1.0)
+  params = nets.init(jax.random.PRNGKey(0), (16, 16, 3), FULL[3][1], cfg)
+  dist = nets.policy(params, jnp.zeros((2, params.spec.policy_input_dim)))
+  np.testing.assert_allclose(dist.loc, [[0.0, 0.5, -1.0]] * 2, atol=1e-6)
+  with pytest.raises(ValueError, match="init_action_mean"):
+    nets.init(jax.random.PRNGKey(0), (16, 16, 1), nets.ActionSpec("discrete", 2), cfg)
+  cfg.net.init_action_mean = (0.0, 0.5)
+  with pytest.raises(ValueError, match="one value per dimension"):
+    nets.init(jax.random.PRNGKey(0), (16, 16, 3), FULL[3][1], cfg)

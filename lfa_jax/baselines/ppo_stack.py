@@ -77,7 +77,7 @@ def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> nets.NetSpec:
       channels=tuple(int(c) for c in net.channels), hidden=int(net.hidden), conv_impl=net.conv_impl,
       compute_dtype=hardware.resolve_compute_dtype(net.compute_dtype),
       use_predictor=True,  # policy_input_dim = 2 D, the feature width
-      q_head=False, init_log_std=float(net.init_log_std))
+      q_head=False, init_log_std=float(net.init_log_std), init_action_mean=nets.init_action_mean(net, action_spec))
 
 
 def _encoder(spec: nets.NetSpec) -> nets.Encoder:
