@@ -261,7 +261,8 @@ def report(config, timings: Timings, est: dict) -> str:
       row("ppo_update", est["ppo_s"], f"{timings.ppo_ms:.0f} ms a rollout"),
       row("representation updates", est["rep_s"], f"{timings.rep_ms:.0f} ms each (policy batch {t.policy_batch})"),
       row("evaluations", est["eval_s"], f"{est['evals']} x {config.eval.episodes} episodes at ~{est['eval_len']:.0f} "
-          f"steps (random-policy length unless --eval_len)"),
+          f"steps (random-policy length unless --eval_len)" if est["eval_len"] else
+          f"{est['evals']} evaluations not estimated (no episode length: measure the envs or pass --eval_len)"),
       row("Stage 2 total", est["stage2_s"], f"{est['stage2_steps_per_s']:.1f} env steps/s"),
       "",
       row("run total", est["total_s"], "(compiles, checkpoints and start-up not included)"),

@@ -50,3 +50,4 @@ def test_without_env_timings_rollouts_are_acting_only():
   assert est["rollout_s"] == est["act_s"] and est["env_s"] == 0.0 and est["collect_s"] == 0.0
   assert est["eval_s"] == pytest.approx(19 * 500 * 1.0 / 1000)
   assert "envs not measured" in plan.report(_cpu_config(), t, est)
+  assert "not estimated" in plan.report(_cpu_config(), t, plan.estimate(_cpu_config(), t))
