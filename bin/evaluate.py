@@ -6,8 +6,10 @@
   python bin/evaluate.py --workdir runs/ablate/joint --seed_index 2   # one seed of a multi-seed run
 
 Needs only the workdir: its config.json and checkpoints/ (or params/, the exported
-params without optimiser state; see `lfa_jax.export`). Seeds default to the
-config's evaluation seeds, which never overlap the training ones.
+params without optimiser state; see `lfa_jax.export`). Seeds default to the run's
+'report' set (--seed_set), which never overlaps the training seeds nor the 'select'
+seeds on which the in-training evaluations chose the best checkpoint; the printed line
+and the --out JSON (seed_set, seeds) say which set was used.
 """
 
 import json
@@ -21,7 +23,10 @@ from lfa_jax import export
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir, or a folder written by export.")
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint number (default: the best by eval return, else the latest).")
 _EPISODES = flags.DEFINE_integer("episodes", 10, "Number of episodes.")
-_SEEDS = flags.DEFINE_list("seeds", None, "Explicit episode seeds (overrides --episodes).")
+_SEEDS = flags.DEFINE_list("seeds", None, "Explicit episode seeds (overrides --episodes and --seed_set).")
+_SEED_SET = flags.DEFINE_enum("seed_set", "report", ["report", "select"],
+                              "Seeds to evaluate on: 'report' (disjoint from the checkpoint-selection seeds) or "
+                              "'select' (those the in-training evaluations, and so the best checkpoint, used).")
 _OUT = flags.DEFINE_string("out", None, "Write the returns and summary as JSON here.")
 _VIDEO = flags.DEFINE_string("video", None, "Record episode 0 as an mp4: frame | reconstruction | predicted next frame.")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 100_000, "Step cap per episode.")
@@ -56,16 +61,26 @@ def _evaluate_baseline(algo: str) -> int:
     return 2
   seeds = [int(s) for s in _SEEDS.value] if _SEEDS.value else None
   try:
-    summary = baselines.evaluate(workdir, seeds, _EPISODES.value, _STEP.value, _MAX_STEPS.value)
+    summary = baselines.evaluate(workdir, seeds, _EPISODES.value, _STEP.value, _MAX_STEPS.value, _SEED_SET.value)
   except (export.CheckpointError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   print(f"{summary['env']} ({algo}): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
-        f"{summary['episodes']} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {summary['source']})")
+        f"{summary['episodes']} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {summary['source']}; "
+        f"{_seed_text(summary)})")
   if _OUT.value:
     with open(_OUT.value, "w") as f:
       json.dump(summary, f, indent=2)
   return 0
+
+
+def _seed_text(summary: dict) -> str:
+  """'report seeds 1500003..1500102' and the like, for the printed summary."""
+  seeds = summary["seeds"]
+  span = f"{seeds[0]}..{seeds[-1]}" if seeds == list(range(seeds[0], seeds[0] + len(seeds))) else ",".join(map(str, seeds))
+  note = {"report": ", disjoint from the checkpoint-selection seeds",
+          "select": ", the checkpoint-selection seeds"}.get(summary["seed_set"], "")
+  return f"{summary['seed_set']} seeds {span}{note}"
 
 
 def _saved_algo() -> str:
@@ -97,10 +112,13 @@ def main(argv):
   except (export.CheckpointError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  seeds = [int(s) for s in _SEEDS.value] if _SEEDS.value else agent.eval_seeds(_EPISODES.value)
-  summary = agent.evaluate(seeds, max_steps=_MAX_STEPS.value, video=_VIDEO.value)
+  seeds = [int(s) for s in _SEEDS.value] if _SEEDS.value else None
+  seed_set = "explicit" if seeds else _SEED_SET.value
+  seeds = seeds or agent.eval_seeds(_EPISODES.value, seed_set)
+  summary = agent.evaluate(seeds, max_steps=_MAX_STEPS.value, video=_VIDEO.value, seed_set=seed_set)
   print(f"{agent.config.env_name}: return {summary['mean']:.1f} +- {summary['std']:.1f} "
-        f"over {len(seeds)} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {agent.source})")
+        f"over {len(seeds)} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {agent.source}; "
+        f"{_seed_text(summary)})")
   if _OUT.value:
     with open(_OUT.value, "w") as f:
       json.dump(summary, f, indent=2)

@@ -1,4 +1,12 @@
-"""Deterministic evaluation: K episodes on separately seeded environments, stepped as one batch."""
+"""Deterministic evaluation: K episodes on separately seeded environments, stepped as one batch.
+
+Evaluation seeds come in two disjoint sets per run (seed s, eval.seed_offset O):
+  'select': s * 1000 + O + j, j < eval.episodes, the in-training evaluations that choose
+            the best checkpoint (every trainer, LFA and baselines);
+  'report': s * 1000 + O + REPORT_SEED_SHIFT + j, the final numbers (`bin/evaluate.py`'s
+            default), which no checkpoint was chosen on.
+Both lie between the training seeds (s * 1000 + i) and the health seeds (`lfa_jax.health`).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +17,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from lfa_jax import networks as nets
+
+SEED_SETS = ("select", "report")
+# Report seeds start this far above the selection seeds, so the sets are disjoint for up to this many episodes.
+REPORT_SEED_SHIFT = 500_000
+
+
+def env_seeds(config, seed_set: str, episodes: int | None = None) -> list[int]:
+  """The environment seeds of `seed_set` ('select' or 'report') of a run, `episodes` of them (default eval.episodes)."""
+  if seed_set not in SEED_SETS:
+    raise ValueError(f"unknown evaluation seed set {seed_set!r}; expected one of {SEED_SETS}")
+  episodes = int(config.eval.episodes if episodes is None else episodes)
+  if not 1 <= episodes <= REPORT_SEED_SHIFT:
+    raise ValueError(f"an evaluation seed set holds 1 to {REPORT_SEED_SHIFT} episodes, got {episodes}")
+  base = int(config.seed) * 1000 + int(config.eval.seed_offset) + (REPORT_SEED_SHIFT if seed_set == "report" else 0)
+  return [base + j for j in range(episodes)]
 
 
 def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequence[int], act_fn,

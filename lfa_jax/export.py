@@ -44,18 +44,20 @@ class Agent:
   params: nets.Params
   source: str
 
-  def eval_seeds(self, episodes: int) -> list[int]:
-    base = int(self.config.seed) * 1000 + int(self.config.eval.seed_offset)
-    return [base + j for j in range(int(episodes))]
+  def eval_seeds(self, episodes: int, seed_set: str = "report") -> list[int]:
+    """`episodes` seeds of `seed_set`: 'report' (never used to choose a checkpoint) or 'select' (see evaluation)."""
+    return evaluation.env_seeds(self.config, seed_set, episodes)
 
-  def evaluate(self, seeds: Sequence[int], max_steps: int = 100_000, video: Optional[str] = None) -> dict:
+  def evaluate(self, seeds: Sequence[int], max_steps: int = 100_000, video: Optional[str] = None,
+               seed_set: str = "explicit") -> dict:
+    """Deterministic returns on `seeds`; the summary names their `seed_set` ('report', 'select' or 'explicit')."""
     act = learner_lib.make_act_fn(deterministic=True)
     recorder = _VideoRecorder(self.params) if video else None
     returns = evaluation.evaluate(self.params, trainer.make_env_fn(self.config), seeds, act, max_steps=max_steps,
                                   on_frame=recorder.add if recorder else None)
     if recorder:
       recorder.write(video)
-    return {"env": self.config.env_name, "source": self.source, "seeds": [int(s) for s in seeds],
+    return {"env": self.config.env_name, "source": self.source, "seed_set": seed_set, "seeds": [int(s) for s in seeds],
             "returns": [float(r) for r in returns], "mean": float(np.mean(returns)), "std": float(np.std(returns)),
             "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
 

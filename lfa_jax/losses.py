@@ -192,7 +192,6 @@ class RepBatch(NamedTuple):
   """Replay pairs for the representation loss: obs_t, obs_tp1 u8 [B, H, W, C]; actions [B] or [B, A]; mask [B]."""
   obs: jax.Array
   actions: jax.Array
-  noise_std: Any = None
   next_obs: jax.Array
   mask: jax.Array
 
@@ -213,6 +212,7 @@ class PolicyObsBatch(NamedTuple):
   logp: jax.Array
   advantages: jax.Array
   returns: jax.Array
+  noise_std: Any = None
 
 
 def representation_loss(params: nets.Params, batch: RepBatch | SeqRepBatch, policy_batch: PolicyObsBatch | None,
@@ -259,4 +259,3 @@ def representation_loss(params: nets.Params, batch: RepBatch | SeqRepBatch, poli
     del pol_metrics
   metrics["rep/loss"] = total
   return total, metrics
-  noise_std: Any = None

@@ -68,7 +68,8 @@ def train_env_seed(config, i: int) -> int:
 
 
 def eval_env_seeds(config) -> list[int]:
-  return [int(config.seed) * 1000 + int(config.eval.seed_offset) + j for j in range(int(config.eval.episodes))]
+  """The eval.episodes seeds of the in-training evaluations, which choose the best checkpoint ('select')."""
+  return evaluation.env_seeds(config, "select")
 
 
 def make_env_fn(config):

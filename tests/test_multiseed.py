@@ -116,7 +116,7 @@ def _check_workdir(wd, state):
   assert agent.config.seed == SEEDS[ALONE]
   for a, b in zip(jax.tree_util.tree_leaves(agent.params), jax.tree_util.tree_leaves(state.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  assert agent.eval_seeds(2) == trainer.eval_env_seeds(_tiny())
+  assert agent.eval_seeds(2, "select") == trainer.eval_env_seeds(_tiny())
   with pytest.raises(ckpt_lib.CheckpointError, match="out of range"):
     multiseed.load_seed_agent(wd, 2)
   with pytest.raises(ckpt_lib.CheckpointError, match="holds seeds"):

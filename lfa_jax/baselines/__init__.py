@@ -31,9 +31,14 @@ def train(config, workdir: str, progress: bool = True) -> dict:
 
 
 def evaluate(workdir, seeds: Optional[Sequence[int]] = None, episodes: int = 10, step: Optional[int] = None,
-             max_steps: int = 100_000) -> dict:
-  """Deterministic returns of a baseline workdir's checkpoint (best by eval return, else the latest)."""
+             max_steps: int = 100_000, seed_set: str = "report") -> dict:
+  """Deterministic returns of a baseline workdir's checkpoint (best by eval return, else the latest).
+
+  Without `seeds`, `episodes` seeds of `seed_set` ('report' or 'select', see `lfa_jax.evaluation`);
+  the summary's seed_set is 'explicit' when `seeds` are given.
+  """
   from lfa_jax import checkpoint as ckpt_lib
+  from lfa_jax import evaluation
   from lfa_jax import networks as nets
   from lfa_jax import trainer as lfa_trainer
   from lfa_jax.baselines import common, framestack
@@ -41,14 +46,15 @@ def evaluate(workdir, seeds: Optional[Sequence[int]] = None, episodes: int = 10,
   mod = module(algo)
   config, params, source = mod.load(workdir, step)
   if seeds is None:
-    base = int(config.seed) * 1000 + int(config.eval.seed_offset)
-    seeds = [base + j for j in range(int(episodes))]
+    seeds = evaluation.env_seeds(config, seed_set, episodes)
+  else:
+    seed_set = "explicit"
   spec = nets.ActionSpec.from_space(common.action_space_of(config))
   low = None if spec.discrete else np.asarray(spec.low)
   high = None if spec.discrete else np.asarray(spec.high)
   returns = framestack.evaluate_stacked(mod.act_deterministic, params, lfa_trainer.make_env_fn(config), seeds,
                                         int(config.env.frame_stack), low, high, max_steps=max_steps)
-  return {"env": config.env_name, "algo": algo, "source": source, "seeds": [int(s) for s in seeds],
+  return {"env": config.env_name, "algo": algo, "source": source, "seed_set": seed_set, "seeds": [int(s) for s in seeds],
           "returns": [float(r) for r in returns], "mean": float(np.mean(returns)), "std": float(np.std(returns)),
           "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
 
