@@ -142,6 +142,7 @@ class PPOBatch(NamedTuple):
   logp: jax.Array
   advantages: jax.Array
   returns: jax.Array
+  noise_std: Any = None
 
 
 def ppo_loss(params: nets.Params, batch: PPOBatch, clip: float, value_coef: float, entropy_coef: float,

@@ -436,6 +436,10 @@ def log_prob(dist: PolicyDist, action: jax.Array, noise_std: jax.Array | float |
     logp = jax.nn.log_softmax(dist.loc)
     return jnp.take_along_axis(logp, action[:, None].astype(jnp.int32), axis=-1)[:, 0]
   log_std = jnp.broadcast_to(dist.log_std, dist.loc.shape)
+  if noise_std is not None:
+    noise = jnp.asarray(noise_std, jnp.float32)
+    noise = noise[:, None] if noise.ndim == 1 else noise  # [B] -> [B, 1]
+    log_std = 0.5 * jnp.log(jnp.exp(2.0 * log_std) + noise ** 2)
   z = (action - dist.loc) * jnp.exp(-log_std)
   return jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * _LOG_2PI, axis=-1)
 
@@ -459,10 +463,6 @@ def param_counts(params: Params) -> dict[str, int]:
   counts = {}
   for name in ("encoder", "decoder", "predictor", "actor", "critic", "q"):
     tree = getattr(params, name)
-  if noise_std is not None:
-    noise = jnp.asarray(noise_std, jnp.float32)
-    noise = noise[:, None] if noise.ndim == 1 else noise  # [B] -> [B, 1]
-    log_std = 0.5 * jnp.log(jnp.exp(2.0 * log_std) + noise ** 2)
     counts[name] = int(sum(np.size(x) for x in jax.tree_util.tree_leaves(tree))) if tree is not None else 0
   counts["total"] = sum(counts.values())
   return counts
