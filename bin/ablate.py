@@ -31,6 +31,7 @@ from ml_collections import config_flags
 
 from lfa_jax import baselines
 from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import cli
 from lfa_jax import config as config_lib
 from lfa_jax import multiseed
 
@@ -148,4 +149,4 @@ def _write(path: Path, obj) -> None:
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from lfa_jax import export
+from lfa_jax import cli, export
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir, or a folder written by export.")
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint number (default: the best by eval return, else the latest).")
@@ -33,6 +33,26 @@ _MAX_STEPS = flags.DEFINE_integer("max_steps", 100_000, "Step cap per episode.")
 _SEED_INDEX = flags.DEFINE_integer("seed_index", None, "Multi-seed workdir (bin/ablate.py): evaluate the seed at "
                                    "this position of its seeds.json alone.")
 flags.mark_flag_as_required("workdir")
+
+
+def _episode_seeds():
+  """The explicit --seeds as ints (None when not given); raises ValueError for an empty or non-integer list."""
+  if _SEEDS.value is None:
+    return None
+  if not _SEEDS.value:
+    raise ValueError("--seeds is empty: give comma-separated integers (--seeds 1,2,3), or drop it to evaluate "
+                     "--episodes episodes on the config's evaluation seeds")
+  try:
+    return [int(s) for s in _SEEDS.value]
+  except ValueError:
+    raise ValueError(f"--seeds must be comma-separated integers, got {','.join(_SEEDS.value)!r}") from None
+
+
+def _check_counts() -> None:
+  if _EPISODES.value < 1:
+    raise ValueError(f"--episodes must be >= 1, got {_EPISODES.value}")
+  if _MAX_STEPS.value < 1:
+    raise ValueError(f"--max_steps must be >= 1, got {_MAX_STEPS.value}")
 
 
 def _evaluate_baseline(algo: str) -> int:
@@ -59,7 +79,7 @@ def _evaluate_baseline(algo: str) -> int:
   if _VIDEO.value:
     print(f"error: --video shows VAE reconstructions; algo {algo!r} has no VAE", file=sys.stderr)
     return 2
-  seeds = [int(s) for s in _SEEDS.value] if _SEEDS.value else None
+  seeds = _episode_seeds()
   try:
     summary = baselines.evaluate(workdir, seeds, _EPISODES.value, _STEP.value, _MAX_STEPS.value, _SEED_SET.value)
   except (export.CheckpointError, FileNotFoundError) as e:
@@ -104,6 +124,8 @@ def _load_agent():
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  _check_counts()
+  _episode_seeds()
   algo = _saved_algo()
   if algo != "lfa":
     return _evaluate_baseline(algo)
@@ -112,7 +134,7 @@ def main(argv):
   except (export.CheckpointError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  seeds = [int(s) for s in _SEEDS.value] if _SEEDS.value else None
+  seeds = _episode_seeds()
   seed_set = "explicit" if seeds else _SEED_SET.value
   seeds = seeds or agent.eval_seeds(_EPISODES.value, seed_set)
   summary = agent.evaluate(seeds, max_steps=_MAX_STEPS.value, video=_VIDEO.value, seed_set=seed_set)
@@ -126,4 +148,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -239,7 +239,11 @@ def main(argv=None) -> int:
   p.add_argument("--allow_missing", action="store_true", help="report the seeds present, naming those missing")
   p.add_argument("--reps", type=int, default=50_000, help="bootstrap resamples")
   a = p.parse_args(argv)
-  seeds = [int(s) for s in a.seeds.split(",")] if a.seeds else None
+  try:
+    seeds = [int(s) for s in a.seeds.split(",")] if a.seeds is not None else None
+  except ValueError:
+    print(f"error: --seeds must be comma-separated integers, got {a.seeds!r}", file=sys.stderr)
+    return 2
   envs = {}
   for root in map(Path, a.roots):
     names = a.variants.split(",") if a.variants else sorted(d.name for d in root.iterdir()
@@ -293,4 +297,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  try:
+    sys.exit(main())
+  except (ValueError, KeyError, OSError) as e:  # e.g. a truncated summary.json: one line, exit 2
+    from lfa_jax import cli
+    sys.exit(cli.fail(cli.message(e)))

@@ -5,13 +5,15 @@
   python bin/train.py --config configs/smoke.py --workdir runs/smoke --config.seed=42
   python bin/train.py --config configs/takecover_ppo_stack.py --workdir runs/takecover_ppo_stack
 
-Running again with the same workdir resumes from its latest checkpoint.
+Running again with the same workdir resumes from its latest intact checkpoint. A mistake
+(a config value out of range, an unknown config key, an unusable workdir) is one
+`error: ...` line and exit status 2.
 """
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from lfa_jax import trainer
+from lfa_jax import cli, trainer
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file (configs/*.py).", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints, logs and the resolved config go.")
@@ -32,4 +34,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -11,12 +11,25 @@ orbax writes each checkpoint into a temporary folder and renames it when complet
 so an interrupted or failed write (kill -9, disk full) never becomes the latest
 checkpoint; `latest_step` only sees finished ones. The last `keep` checkpoints are
 kept, and the best by evaluation return as well.
+
+Integrity. Each checkpoint holds an `integrity` item, written inside the same
+atomic save: sha256 digests of the train state's arrays, of the replay arrays and
+of the host JSON. `restore` recomputes them and also checks that every float of the
+train state is finite, so a garbled file raises `CheckpointError` naming the step
+instead of loading silently. (Checkpoints written before the digests existed load
+with the finiteness check only.) `restore_intact`, used to resume training, falls
+back to the newest checkpoint that passes and moves the failed ones to
+`corrupt_checkpoints/` beside `checkpoints/`, logging each step it skipped.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
+import shutil
+import time
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
@@ -29,11 +42,17 @@ from orbax.checkpoint._src.checkpoint_managers import preservation_policy as pp
 
 from lfa_jax import config as config_lib
 
+log = logging.getLogger(__name__)
+
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
+# Where `restore_intact` moves checkpoints that failed their integrity check.
+QUARANTINE_DIR = "corrupt_checkpoints"
+INTEGRITY_ITEM = "integrity"
 BEST_METRIC = "eval_return"
 # Config fields that may change between a run and its resumption.
-RESUMABLE_CHANGES = ("train.total_steps", "log.checkpoint_every", "log.keep", "log.tensorboard", "eval.every",
+RESUMABLE_CHANGES = ("train.total_steps", "log.checkpoint_every", "log.pretrain_checkpoint_every", "log.keep",
+                     "log.tensorboard", "eval.every",
                      "train.actor_mode", "train.env_workers",
                      "net.conv_impl", "net.compute_dtype",  # these two: same function, other kernels
                      "train.seed_exec",  # multi-seed execution: same numerics
@@ -77,23 +96,59 @@ def config_to_dict(config) -> dict:
   return config.to_dict() if hasattr(config, "to_dict") else dict(config)
 
 
+def has_checkpoint(workdir: str | os.PathLike) -> bool:
+  """Whether `workdir` holds a finished checkpoint: a step folder (not one of orbax's temporary ones) under
+  `checkpoints/`, or under `seed_<s>/checkpoints/` (the seed folders of a baseline's bin/ablate.py folder)."""
+  dirs = [Path(workdir) / CHECKPOINT_DIR, *Path(workdir).glob(f"seed_*/{CHECKPOINT_DIR}")]
+  return any(d.is_dir() and any(p.name.isdigit() and p.is_dir() for p in d.iterdir()) for d in dirs)
+
+
+def check_config(workdir: str | os.PathLike, config) -> None:
+  """Raises CheckpointError when `workdir` has checkpoints of another config; writes nothing.
+
+  A workdir without a finished checkpoint is fresh: a config.json left there by a run
+  that failed before its first checkpoint does not bind the next one.
+  """
+  path = Path(workdir) / CONFIG_FILE
+  if not path.exists() or not has_checkpoint(workdir):
+    return
+  new = json.loads(json.dumps(config_to_dict(config), default=list))
+  old = load_config_dict(workdir)
+  check_algo(old, new.get("algo", DEFAULT_ALGO), workdir)
+  a, b = _flatten(old), _flatten(new)
+  # A key added to the default config after the workdir was written is no difference at its default value.
+  defaults = _flatten(json.loads(json.dumps(config_lib.default_config().to_dict(), default=list)))
+  diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES
+                and not (k not in a and k in defaults and b.get(k) == defaults[k]))
+  if diff:
+    details = "; ".join(f"{k}: {a.get(k)!r} in the workdir, {b.get(k)!r} now" for k in diff)
+    raise CheckpointError(
+        f"workdir {workdir} belongs to a different config ({details}). "
+        f"Use a new --workdir, or pass the same config to resume.")
+
+
+def check_writable(*dirs: str | os.PathLike) -> None:
+  """Creates each folder and writes and removes a probe file in it; raises CheckpointError if that fails.
+
+  Run at start, so a read-only workdir or checkpoints/ is reported before any training, not at the first save.
+  """
+  for d in dirs:
+    d = Path(d)
+    probe = d / f".write_probe.{os.getpid()}"
+    try:
+      d.mkdir(parents=True, exist_ok=True)
+      probe.write_bytes(b"ok")
+      probe.unlink()
+    except OSError as e:
+      raise CheckpointError(f"{d} is not writable ({type(e).__name__}: {e}); fix its permissions or free space, "
+                            f"or pass another --workdir") from None
+
+
 def write_config(workdir: str | os.PathLike, config) -> None:
-  """Saves the resolved config, or checks it against the one already there."""
+  """Saves the resolved config, after checking it against the one already there (`check_config`)."""
+  check_config(workdir, config)
   path = Path(workdir) / CONFIG_FILE
   new = json.loads(json.dumps(config_to_dict(config), default=list))
-  if path.exists():
-    old = load_config_dict(workdir)
-    check_algo(old, new.get("algo", DEFAULT_ALGO), workdir)
-    a, b = _flatten(old), _flatten(new)
-    # A key added to the default config after the workdir was written is no difference at its default value.
-    defaults = _flatten(json.loads(json.dumps(config_lib.default_config().to_dict(), default=list)))
-    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES
-                  and not (k not in a and k in defaults and b.get(k) == defaults[k]))
-    if diff:
-      details = "; ".join(f"{k}: {a.get(k)!r} in the workdir, {b.get(k)!r} now" for k in diff)
-      raise CheckpointError(
-          f"workdir {workdir} belongs to a different config ({details}). "
-          f"Use a new --workdir, or pass the same config to resume.")
   Path(workdir).mkdir(parents=True, exist_ok=True)
   tmp = path.with_suffix(".json.tmp")
   tmp.write_text(json.dumps(new, indent=2, sort_keys=True))
@@ -111,10 +166,64 @@ def load_config_dict(workdir: str | os.PathLike) -> dict:
 
 
 def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
-  """The saved config as a ConfigDict, lists turned back into tuples."""
+  """The saved config as a ConfigDict, lists turned back into tuples.
+
+  Fields added to the default config after the workdir was written take their default
+  values, which keep the behaviour the run had (so older workdirs load for evaluation).
+  """
   def to_tuples(d):
     return {k: to_tuples(v) if isinstance(v, dict) else (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-  return ml_collections.ConfigDict(to_tuples(load_config_dict(workdir)))
+
+  def merged(default, saved):
+    out = dict(default)
+    for k, v in saved.items():
+      out[k] = merged(default[k], v) if isinstance(v, dict) and isinstance(default.get(k), dict) else v
+    return out
+  return ml_collections.ConfigDict(to_tuples(merged(config_lib.default_config().to_dict(), load_config_dict(workdir))))
+
+
+def _leaves(tree) -> list:
+  return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def tree_digest(tree) -> str:
+  """sha256 over the dtype, shape and bytes of every array leaf of `tree`, in tree order."""
+  h = hashlib.sha256()
+  for x in _leaves(tree):
+    h.update(f"{x.dtype.str}{x.shape}".encode())
+    h.update(np.ascontiguousarray(x).tobytes())
+  return h.hexdigest()
+
+
+def json_digest(obj) -> str:
+  """sha256 of `obj` as canonical JSON (after a JSON round trip, so tuples and lists agree)."""
+  return hashlib.sha256(json.dumps(json.loads(json.dumps(obj)), sort_keys=True).encode()).hexdigest()
+
+
+def nonfinite_leaves(tree) -> list[str]:
+  """Paths of the floating-point leaves of `tree` that hold a NaN or an infinity."""
+  bad = []
+  for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+    x = np.asarray(x)
+    if x.dtype.kind == "f" and not np.all(np.isfinite(x)):
+      bad.append(jax.tree_util.keystr(path))
+  return bad
+
+
+def _check_metrics_files(directory: Path) -> None:
+  """orbax reads every checkpoint's metrics/metrics when it opens a folder; a corrupt one is named here first."""
+  if not directory.is_dir():
+    return
+  for step_dir in sorted(p for p in directory.iterdir() if p.name.isdigit() and p.is_dir()):
+    path = step_dir / "metrics" / "metrics"
+    if path.exists():
+      try:
+        json.loads(path.read_text())
+      except (ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(
+            f"checkpoint {step_dir.name} has a corrupt metrics file {path} ({type(e).__name__}: {e}); "
+            f"delete the folder {step_dir} to fall back to the checkpoints before it, or start a new workdir"
+        ) from None
 
 
 class Checkpointer:
@@ -124,6 +233,7 @@ class Checkpointer:
     self.directory = Path(workdir).absolute() / CHECKPOINT_DIR
     if not create and not self.directory.exists():
       raise CheckpointError(f"no checkpoints in {workdir} (expected {self.directory})")
+    _check_metrics_files(self.directory)
     policy = pp.AnyPreservationPolicy([
         pp.LatestN(n=keep),
         pp.BestN(get_metric_fn=lambda m: m[BEST_METRIC], n=1, keep_checkpoints_without_metrics=False),
@@ -146,12 +256,17 @@ class Checkpointer:
 
   def save(self, step: int, state, host: Mapping[str, Any], replay: Optional[Mapping[str, np.ndarray]] = None,
            eval_return: Optional[float] = None) -> None:
+    """Writes checkpoint `step` atomically, with the digests that `restore` checks (module docstring)."""
+    state_dict = serialization.to_state_dict(jax.device_get(state))
+    integrity = {"state": tree_digest(state_dict), "host": json_digest(dict(host))}
     items = {
-        "state": ocp.args.StandardSave(serialization.to_state_dict(jax.device_get(state))),
+        "state": ocp.args.StandardSave(state_dict),
         "host": ocp.args.JsonSave(dict(host)),
     }
     if replay is not None:
       items["replay"] = ocp.args.StandardSave(dict(replay))
+      integrity["replay"] = tree_digest(dict(replay))
+    items[INTEGRITY_ITEM] = ocp.args.JsonSave(integrity)
     metrics = None if eval_return is None else {BEST_METRIC: float(eval_return)}
     self.manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics, force=True)
     self.manager.wait_until_finished()
@@ -173,15 +288,65 @@ class Checkpointer:
     has_replay = (item_dir / "replay").exists()
     if with_replay and has_replay:
       items["replay"] = ocp.args.StandardRestore()
+    has_integrity = (item_dir / INTEGRITY_ITEM).exists()
+    if has_integrity:
+      items[INTEGRITY_ITEM] = ocp.args.JsonRestore()
+    fix = "Delete that step folder to fall back to an earlier one, or start a new workdir."
     try:
       restored = self.manager.restore(step, args=ocp.args.Composite(**items))
       state = serialization.from_state_dict(target_state, restored["state"])
     except Exception as e:  # orbax raises many types for truncated or altered files
       raise CheckpointError(
-          f"checkpoint {item_dir} is corrupt or does not match this config ({type(e).__name__}: {e}). "
-          f"Delete that step folder to fall back to an earlier one, or start a new workdir.") from e
+          f"checkpoint {step} ({item_dir}) is corrupt or does not match this config ({type(e).__name__}: {e}). "
+          f"{fix}") from e
     replay = restored["replay"] if (with_replay and has_replay) else None
+    if has_integrity:
+      want = restored[INTEGRITY_ITEM]
+      got = {"state": tree_digest(restored["state"]), "host": json_digest(dict(restored["host"]))}
+      if replay is not None and "replay" in want:
+        got["replay"] = tree_digest(dict(replay))
+      bad = sorted(k for k in got if want.get(k) != got[k])
+      if bad:
+        raise CheckpointError(f"checkpoint {step} ({item_dir}) is corrupt: the sha256 of its {' and '.join(bad)} "
+                              f"does not match the one saved with it. {fix}")
+    bad = nonfinite_leaves(restored["state"])
+    if bad:
+      raise CheckpointError(f"checkpoint {step} ({item_dir}) is corrupt: non-finite values in "
+                            f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}. {fix}")
     return state, dict(restored["host"]), replay
+
+  def restore_intact(self, target_state, with_replay: bool = True):
+    """(step, state, host, replay) of the newest checkpoint that restores intact; None without checkpoints.
+
+    For resuming training: a checkpoint that fails `restore` is skipped with a warning, and
+    once an intact one is found the skipped ones move to `corrupt_checkpoints/` (so their step
+    numbers are free for the next saves). Raises CheckpointError when none is intact.
+    """
+    steps = sorted(self.all_steps(), reverse=True)
+    if not steps:
+      return None
+    errors = []
+    for step in steps:
+      try:
+        state, host, replay = self.restore(target_state, step, with_replay=with_replay)
+      except CheckpointError as e:
+        log.warning("skipping checkpoint %d: %s", step, e)
+        errors.append((step, e))
+        continue
+      for bad, _ in errors:
+        self._quarantine(bad)
+      if errors:
+        log.warning("resuming from checkpoint %d; skipped corrupt checkpoint(s) %s (moved to %s)", step,
+                    [b for b, _ in errors], self.directory.parent / QUARANTINE_DIR)
+      return step, state, host, replay
+    raise CheckpointError(f"no intact checkpoint in {self.directory}: " + "; ".join(str(e) for _, e in errors)
+                          + " Start a new workdir.")
+
+  def _quarantine(self, step: int) -> None:
+    dest = self.directory.parent / QUARANTINE_DIR / f"{step}-{time.strftime('%Y%m%d-%H%M%S')}"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(self.directory / str(step)), str(dest))
+    self.manager.reload()
 
   def close(self) -> None:
     self.manager.close()

@@ -164,6 +164,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.log = ml_collections.ConfigDict()
   # Environment steps between checkpoints.
   c.log.checkpoint_every = 20_000
+  # Stage 1 pre-training updates between checkpoints (a kill -9 loses at most this many; they resume mid-epoch).
+  c.log.pretrain_checkpoint_every = 500
   # Most recent checkpoints kept (the best by eval return is kept as well).
   c.log.keep = 3
   # Write TensorBoard event files beside metrics.jsonl.
@@ -192,9 +194,113 @@ def _check_keys(config: Mapping[str, Any], reference: Mapping[str, Any], path: s
       _check_keys(value, ref, f"{path}{key}.")
 
 
+# Valid ranges of the numeric fields: (field, kind, low, high, note). kind 'int' or 'float'; low / high
+# are inclusive bounds, None for unbounded, or strings "(x" / "x)" for exclusive ones.
+NUMERIC_RANGES = (
+    ("seed", "int", 0, None, ""),
+    ("env.frame_skip", "int", 0, None, "0: the env's default"),
+    ("env.image_size", "int", 1, None, ""),
+    ("env.episode_timeout", "int", 0, None, "0: none"),
+    ("net.latent_dim", "int", 1, None, ""),
+    ("net.hidden", "int", 1, None, ""),
+    ("net.lstm_hidden", "int", 1, None, ""),
+    ("loss.beta", "float", 0, None, ""),
+    ("loss.pred_coef", "float", 0, None, ""),
+    ("loss.policy_coef", "float", 0, None, ""),
+    ("loss.clip", "float", "(0", None, ""),
+    ("loss.value_coef", "float", 0, None, ""),
+    ("loss.entropy_coef", "float", 0, None, ""),
+    ("loss.q_coef", "float", 0, None, ""),
+    ("loss.reward_scale", "float", "(0", None, ""),
+    ("loss.gamma", "float", 0, 1, ""),
+    ("loss.lam", "float", 0, 1, ""),
+    ("optim.lr", "float", "(0", None, ""),
+    ("optim.b1", "float", 0, "1)", ""),
+    ("optim.b2", "float", 0, "1)", ""),
+    ("optim.weight_decay", "float", 0, None, ""),
+    ("optim.max_grad_norm", "float", "(0", None, ""),
+    ("train.total_steps", "int", 1, None, ""),
+    ("train.pretrain_steps", "int", 0, None, ""),
+    ("train.pretrain_epochs", "int", 0, None, ""),
+    ("train.rep_batch", "int", 1, None, ""),
+    ("train.rep_every", "int", 1, None, "env steps between representation updates"),
+    ("train.policy_batch", "int", 1, None, ""),
+    ("train.num_envs", "int", 1, None, ""),
+    ("train.rollout_len", "int", 1, None, ""),
+    ("train.ppo_epochs", "int", 1, None, ""),
+    ("train.minibatch", "int", 1, None, ""),
+    ("train.noise_start", "float", 0, None, ""),
+    ("train.noise_end", "float", 0, None, ""),
+    ("train.replay_capacity", "int", 2, None, ""),
+    ("train.env_workers", "int", 0, None, "0: envs in the learner's process"),
+    ("train.bptt", "int", 1, None, ""),
+    ("sac.batch", "int", 1, None, ""),
+    ("sac.learning_starts", "int", 0, None, ""),
+    ("sac.update_every", "int", 1, None, ""),
+    ("sac.init_alpha", "float", "(0", None, ""),
+    ("sac.target_entropy_scale", "float", 0, 1, ""),
+    ("eval.every", "int", 1, None, "env steps between evaluations"),
+    ("eval.episodes", "int", 1, None, ""),
+    ("eval.seed_offset", "int", 0, None, ""),
+    ("log.checkpoint_every", "int", 1, None, "env steps between checkpoints"),
+    ("log.pretrain_checkpoint_every", "int", 0, None, "0: only at the end of Stage 1"),
+    ("log.keep", "int", 1, None, ""),
+)
+
+_MISSING = object()
+
+
+def _field(config: Mapping[str, Any], path: str):
+  node = config
+  for part in path.split("."):
+    if not _is_group(node) or part not in node:
+      return _MISSING
+    node = node[part]
+  return node
+
+
+def _range_text(low, high) -> str:
+  lo = "" if low is None else (f"> {str(low)[1:]}" if isinstance(low, str) else f">= {low}")
+  hi = "" if high is None else (f"< {str(high)[:-1]}" if isinstance(high, str) else f"<= {high}")
+  return " and ".join(x for x in (lo, hi) if x)
+
+
+def _check_ranges(config: Mapping[str, Any]) -> None:
+  """Raises ValueError naming the field and its valid range for a numeric field out of range or of the wrong type."""
+  for path, kind, low, high, note in NUMERIC_RANGES:
+    value = _field(config, path)
+    if value is _MISSING:
+      continue
+    want = "an integer" if kind == "int" else "a number"
+    why = f" ({note})" if note else ""
+    ok_type = isinstance(value, int) if kind == "int" else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type:
+      raise ValueError(f"{path} must be {want} {_range_text(low, high)}{why}, got {value!r}")
+    lo = float(str(low).strip("(")) if low is not None else None
+    hi = float(str(high).strip(")")) if high is not None else None
+    if ((lo is not None and (value <= lo if isinstance(low, str) else value < lo))
+        or (hi is not None and (value >= hi if isinstance(high, str) else value > hi))):
+      raise ValueError(f"{path} must be {want} {_range_text(low, high)}{why}, got {value!r}")
+  channels = _field(config, "net.channels")
+  if channels is not _MISSING:
+    if (not isinstance(channels, (tuple, list)) or not channels
+        or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in channels)):
+      raise ValueError(f"net.channels must be a non-empty tuple of integers >= 1, got {channels!r}")
+    size = _field(config, "env.image_size")
+    if size is not _MISSING and size % 2 ** len(channels):
+      raise ValueError(f"env.image_size must be divisible by 2 ** len(net.channels) = {2 ** len(channels)} "
+                       f"(each conv halves it), got {size}")
+  algo = config.get("algo", "lfa")
+  total, pretrain = _field(config, "train.total_steps"), _field(config, "train.pretrain_steps")
+  if algo == "lfa" and total is not _MISSING and pretrain is not _MISSING and total <= pretrain:
+    raise ValueError(f"train.total_steps ({total}) must be > train.pretrain_steps ({pretrain}): Stage 2, and "
+                     f"every evaluation, runs from train.pretrain_steps to train.total_steps")
+
+
 def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
-  """Raises on keys the default config does not have and on bad enum values."""
+  """Raises on keys the default config does not have, on bad enum values and on numeric fields out of range."""
   _check_keys(config, default_config(), "")
+  _check_ranges(config)
   if "variant" in config and config["variant"] not in VARIANTS:
     raise ValueError(f"unknown variant '{config['variant']}'; expected one of {VARIANTS}")
   net = config.get("net", {})

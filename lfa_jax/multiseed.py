@@ -264,7 +264,7 @@ class _SeedRun:
   replay_batch = trainer.Trainer._replay_batch
   epoch_batches = trainer.Trainer._epoch_batches
 
-  def __init__(self, config, workdir: Path, act, resume_step: Optional[int]):
+  def __init__(self, config, workdir: Path, act):
     self.config = config
     self.spec: Optional[nets.NetSpec] = None  # set by the trainer once the params exist
     self.seed = int(config.seed)
@@ -278,9 +278,16 @@ class _SeedRun:
     self.eval_env_fn = env_fn
     self.replay = ReplayBuffer(t.replay_capacity)
     self.rng = np.random.default_rng(self.seed + 7919)
-    self.host = {"episodes": 0, "best_eval": None, "last_eval": None, "rng": None}
-    ckpt_lib.write_config(workdir, config)
-    self.metrics = metrics_lib.MetricsWriter(workdir, config.log.tensorboard, resume_step=resume_step)
+    self.host = {"episodes": 0, "best_eval": None, "last_eval": None, "rng": None,
+                 "pretrain_epoch_rng": None, "pretrain_sums": {}, "pretrain_n": 0}
+    self.metrics = None  # `open_log`, once the trainer has restored its checkpoint
+
+  def open_log(self, resume_step: Optional[int]) -> None:
+    """Writes seed_<s>/config.json and opens its metrics.jsonl, cut back to the restored checkpoint."""
+    ckpt_lib.write_config(self.workdir, self.config)
+    self.metrics = metrics_lib.MetricsWriter(
+        self.workdir, self.config.log.tensorboard, resume_step=resume_step,
+        resume_records=None if resume_step is None else self.host.get("metrics_records"))
 
   def actor_key(self, rollouts: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(self.seed + 104729), int(rollouts))
@@ -316,7 +323,8 @@ class _SeedRun:
     try:
       self.actor.close()
     finally:
-      self.metrics.close()
+      if self.metrics is not None:
+        self.metrics.close()
 
 
 # ----------------------------------------------------------------------------- the trainer
@@ -339,35 +347,41 @@ class MultiSeedTrainer:
     self.workdir = Path(workdir)
     self.progress = progress
     self.seed_exec = resolve_seed_exec(seed_exec or config.train.seed_exec)
+    # Nothing is written to the workdir until every seed's envs and the networks are built.
     self._check_seeds_file()
-    ckpt_lib.write_config(self.workdir, self.config)
-    _write_json(self.workdir / SEEDS_FILE, {"seeds": self.seeds})
-    self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=config.log.keep)
-    resume = self.checkpointer.latest_step()
+    ckpt_lib.check_config(self.workdir, self.config)
     self.host = {"env_steps": 0, "stage": trainer.STAGE_COLLECT, "pretrain_epoch": 0, "rollouts": 0,
-                 "wall_s": 0.0, "last_eval_step": 0, "saves": 0, "seeds": self.seeds, "seed_exec": self.seed_exec}
+                 "wall_s": 0.0, "last_eval_step": 0, "saves": 0, "seeds": self.seeds, "seed_exec": self.seed_exec,
+                 "pretrain_updates": 0, "pretrain_batch": 0, "pretrain_epoch_s": 0.0}
     self.learner = MultiLearner(self.config, len(self.seeds), self.seed_exec)
     self.act = act_fn(False)
     self.act_deterministic = act_fn(True)
     self.runs: list[_SeedRun] = []
+    self.checkpointer = None
+    resume = None
     try:
-      resume_env_step = None
-      host = None
-      if resume is not None:
-        host = self._peek_host(resume)
-        resume_env_step = int(host["env_steps"])
       for c in self.configs:
-        self.runs.append(_SeedRun(c, self.workdir / f"seed_{c.seed}", self.act, resume_env_step))
+        self.runs.append(_SeedRun(c, self.workdir / f"seed_{c.seed}", self.act))
       self.states = build_states(self.config, self.seeds, self.runs[0].actor.vec.single_action_space)
       self.spec = self.states.params.spec
       for run in self.runs:
         run.spec = self.spec
-      if resume is not None:
-        self._restore(resume)
-        log.info("resumed %s at env step %d (stage %s)", workdir, self.env_steps, self.host["stage"])
+      ckpt_lib.check_writable(self.workdir, self.workdir / ckpt_lib.CHECKPOINT_DIR, *(r.workdir for r in self.runs))
+      ckpt_lib.write_config(self.workdir, self.config)
+      _write_json(self.workdir / SEEDS_FILE, {"seeds": self.seeds})
+      self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=config.log.keep)
+      restored = self.checkpointer.restore_intact(self.states)  # falls back past corrupt checkpoints
+      if restored is not None:
+        resume = restored[0]
+        self._restore(*restored)
+        log.info("resumed %s from checkpoint %d at env step %d (stage %s)", workdir, resume, self.env_steps,
+                 self.host["stage"])
+      for run in self.runs:
+        run.open_log(None if resume is None else self.env_steps)
     except BaseException:
       self._close_runs()
-      self.checkpointer.close()
+      if self.checkpointer is not None:
+        self.checkpointer.close()
       raise
     self.resumed_from = resume
     self._last_ckpt_step = self.env_steps
@@ -378,23 +392,16 @@ class MultiSeedTrainer:
 
   def _check_seeds_file(self) -> None:
     path = self.workdir / SEEDS_FILE
-    if path.exists():
+    if path.exists() and ckpt_lib.has_checkpoint(self.workdir):  # no checkpoint: a fresh workdir
       old = json.loads(path.read_text())["seeds"]
       if old != self.seeds:
         raise ckpt_lib.CheckpointError(
             f"workdir {self.workdir} holds seeds {old}, not {self.seeds}. Pass the same --seeds to resume, "
             f"or use a new workdir.")
 
-  def _peek_host(self, step: int) -> dict:
-    import orbax.checkpoint as ocp
-    try:
-      return dict(self.checkpointer.manager.restore(step, args=ocp.args.Composite(host=ocp.args.JsonRestore()))["host"])
-    except Exception as e:
-      raise ckpt_lib.CheckpointError(f"checkpoint {step} in {self.checkpointer.directory} is unreadable "
-                                     f"({type(e).__name__}: {e}); delete that step folder or start anew") from e
-
-  def _restore(self, step: int) -> None:
-    self.states, host, replay = self.checkpointer.restore(self.states, step)
+  def _restore(self, step: int, states, host: dict, replay) -> None:
+    """Takes over a restored checkpoint (`Checkpointer.restore_intact`)."""
+    self.states = states
     if host.get("seeds") != self.seeds:
       raise ckpt_lib.CheckpointError(f"checkpoint {step} holds seeds {host.get('seeds')}, not {self.seeds}")
     per_seed = host.pop("per_seed")
@@ -418,6 +425,7 @@ class MultiSeedTrainer:
     self.host["wall_s"] = self.wall_s()
     for run in self.runs:
       run.host["rng"] = run.rng.bit_generator.state
+      run.host["metrics_records"] = run.metrics.count  # the exact cut-back of its metrics.jsonl on resume
     host = dict(self.host, per_seed=[dict(r.host) for r in self.runs])
     replay = ({f"seed_{r.seed}": r.replay.state_dict() for r in self.runs} if self.config.log.save_replay else None)
     host["saves"] = self.host["saves"] = self.host["saves"] + 1
@@ -465,16 +473,30 @@ class MultiSeedTrainer:
         run.log_episodes(self.env_steps + steps, data)
       self.host["env_steps"] += steps
       bar.update(steps)
+      if self.env_steps < t.pretrain_steps and self.env_steps - self._last_ckpt_step >= self.config.log.checkpoint_every:
+        self.save()
     if stop.set:
       return
     if self.host["stage"] == trainer.STAGE_COLLECT:
       self.host["stage"] = trainer.STAGE_PRETRAIN
       self.save()
-    while self.host["pretrain_epoch"] < t.pretrain_epochs and not stop.set:
+    every = int(self.config.log.get("pretrain_checkpoint_every", 0))
+    host = self.host
+    while host["pretrain_epoch"] < t.pretrain_epochs and not stop.set:
+      # Resumable mid-epoch as trainer.PretrainEpoch: each seed's Generator is rewound to the state
+      # that drew its epoch order, and the lockstep batches already done are skipped.
+      done = int(host["pretrain_batch"])
+      for run in self.runs:
+        if not done:
+          run.host.update(pretrain_epoch_rng=run.rng.bit_generator.state, pretrain_sums={}, pretrain_n=0)
+        else:
+          run.rng.bit_generator.state = run.host["pretrain_epoch_rng"]
+      if not done:
+        host["pretrain_epoch_s"] = 0.0
       tick = time.perf_counter()
       epochs = [r.epoch_batches() for r in self.runs]
       last = [None] * len(self.runs)
-      ms = [[] for _ in self.runs]
+      index = 0
       while not stop.set:
         active = np.zeros(len(self.runs), bool)
         for i, it in enumerate(epochs):
@@ -485,18 +507,37 @@ class MultiSeedTrainer:
           break
         if any(b is None for b in last):
           raise RuntimeError("a seed's replay has no full pre-training batch; raise train.pretrain_steps")
+        index += 1
+        if index <= done:
+          continue
         self.states, m = self.learner.pretrain_step(self.states, np_stack(last), active)
         m = jax.device_get(m)
         for i in np.flatnonzero(active):
-          ms[i].append({k: v[i] for k, v in m.items()})
+          h = self.runs[i].host
+          for k, v in m.items():
+            h["pretrain_sums"][k] = h["pretrain_sums"].get(k, 0.0) + float(v[i])
+          h["pretrain_n"] += 1
+        host["pretrain_batch"] += 1
+        host["pretrain_updates"] += 1
+        if stop.set:
+          break  # the stop checkpoint resumes this epoch at its next batch
+        if every and host["pretrain_updates"] % every == 0:
+          now = time.perf_counter()
+          host["pretrain_epoch_s"] += now - tick
+          tick = now
+          self.save()
+      host["pretrain_epoch_s"] += time.perf_counter() - tick
       if stop.set:
-        break  # an unfinished epoch is redone on resume
-      self.host["pretrain_epoch"] += 1
-      epoch_s = time.perf_counter() - tick
-      for run, rm in zip(self.runs, ms):
-        summary = {k: float(np.mean([float(x[k]) for x in rm])) for k in rm[0]} if rm else {}
-        summary.update({"pretrain/epoch": self.host["pretrain_epoch"], "pretrain/epoch_s": epoch_s})
+        break
+      host["pretrain_epoch"] += 1
+      for run in self.runs:
+        h = run.host
+        summary = {k: v / max(h["pretrain_n"], 1) for k, v in h["pretrain_sums"].items()}
+        summary.update({"pretrain/epoch": host["pretrain_epoch"], "pretrain/epoch_s": host["pretrain_epoch_s"],
+                        "pretrain/updates": host["pretrain_updates"]})
         run.metrics.write(self.env_steps, {f"pretrain/{k}" if "/" not in k else k: v for k, v in summary.items()})
+        h.update(pretrain_epoch_rng=None, pretrain_sums={}, pretrain_n=0)
+      host.update(pretrain_batch=0, pretrain_epoch_s=0.0)
       bar.set_postfix_str(f"pretrain epoch {self.host['pretrain_epoch']}/{t.pretrain_epochs}")
     if not stop.set:
       self.host["stage"] = trainer.STAGE_JOINT

@@ -153,6 +153,63 @@ def num_sequences(config) -> int:
   return max(1, int(config.train.rep_batch) // int(config.train.bptt))
 
 
+def pretrain_host() -> dict:
+  """The host counters of Stage 1's pre-training that let a checkpoint resume it mid-epoch."""
+  return {"pretrain_updates": 0,  # pre-training updates applied, over all epochs
+          "pretrain_batch": 0,  # batches of the current epoch done (0: it has not started)
+          "pretrain_epoch_rng": None,  # the numpy Generator state that draws the current epoch's order
+          "pretrain_sums": {},  # sums of the current epoch's update metrics so far
+          "pretrain_epoch_s": 0.0}  # seconds spent in the current epoch so far
+
+
+class PretrainEpoch:
+  """One pre-training epoch, resumable at any batch through the host counters of `pretrain_host`.
+
+  At the epoch's start it records the Generator state that draws the batch order; a
+  resumed epoch rewinds the Generator to it and skips the batches already done, so the
+  rest of the epoch (and the Generator after it) is that of an uninterrupted run.
+  """
+
+  def __init__(self, host: dict, rng: np.random.Generator):
+    self.host = host
+    if not host["pretrain_batch"]:
+      host.update(pretrain_epoch_rng=rng.bit_generator.state, pretrain_sums={}, pretrain_epoch_s=0.0)
+    else:
+      rng.bit_generator.state = host["pretrain_epoch_rng"]
+    self._tick = time.perf_counter()
+
+  def batches(self, iterator):
+    """The batches of `iterator` (the epoch's, drawn from the rewound Generator) not done yet."""
+    done = int(self.host["pretrain_batch"])
+    for i, batch in enumerate(iterator):
+      if i >= done:
+        yield batch
+
+  def add(self, metrics) -> None:
+    """Books one update's metrics (host scalars)."""
+    sums = self.host["pretrain_sums"]
+    for k, v in metrics.items():
+      sums[k] = sums.get(k, 0.0) + float(v)
+    self.host["pretrain_batch"] += 1
+    self.host["pretrain_updates"] += 1
+
+  def pause(self) -> None:
+    """Books the epoch's time so far (before a checkpoint)."""
+    now = time.perf_counter()
+    self.host["pretrain_epoch_s"] += now - self._tick
+    self._tick = now
+
+  def finish(self) -> dict:
+    """The finished epoch's mean metrics, number, seconds and update count; resets the counters."""
+    self.pause()
+    n = max(int(self.host["pretrain_batch"]), 1)
+    out = {k: v / n for k, v in self.host["pretrain_sums"].items()}
+    out.update({"pretrain/epoch": self.host["pretrain_epoch"], "pretrain/epoch_s": self.host["pretrain_epoch_s"],
+                "pretrain/updates": self.host["pretrain_updates"]})
+    self.host.update(pretrain_batch=0, pretrain_sums={}, pretrain_epoch_s=0.0, pretrain_epoch_rng=None)
+    return out
+
+
 class Trainer:
   """Owns the envs, replay, learner, logs and checkpoints of one workdir."""
 
@@ -163,7 +220,9 @@ class Trainer:
     self.config = config
     self.workdir = Path(workdir)
     self.progress = progress
-    ckpt_lib.write_config(self.workdir, config)
+    # Nothing is written to the workdir until the envs and networks are built: a start that
+    # fails there (unknown env, bad image size) leaves the workdir as it was.
+    ckpt_lib.check_config(self.workdir, config)
     t = config.train
     env_fn = make_env_fn(config)
     env_fns = [functools.partial(env_fn, train_env_seed(config, i)) for i in range(t.num_envs)]
@@ -171,24 +230,36 @@ class Trainer:
     self.actor = actor_lib.Actor(
         env_fns, self.learner.act, t.rollout_len, num_workers=t.env_workers, seed=int(config.seed),
         mode=t.actor_mode, latent_dim=config.net.latent_dim, carry_dim=nets.carry_dim(config))
-    self.state = build(config, self.actor.vec.single_action_space)
-    self.spec = self.state.params.spec
-    self.replay = ReplayBuffer(t.replay_capacity)
-    self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=config.log.keep)
-    self.host = {"env_steps": 0, "stage": STAGE_COLLECT, "pretrain_epoch": 0, "rollouts": 0,
-                 "episodes": 0, "wall_s": 0.0, "best_eval": None, "last_eval": None, "last_eval_step": 0,
-                 "rng": None, "saves": 0}
-    self.rng = np.random.default_rng(int(config.seed) + 7919)
-    resume = self.checkpointer.latest_step()
-    if resume is not None:
-      self.state, host, replay = self.checkpointer.restore(self.state, resume)
+    self.checkpointer = None
+    try:
+      self.state = build(config, self.actor.vec.single_action_space)
+      self.spec = self.state.params.spec
+      self.replay = ReplayBuffer(t.replay_capacity)
+      ckpt_lib.check_writable(self.workdir, self.workdir / ckpt_lib.CHECKPOINT_DIR)
+      ckpt_lib.write_config(self.workdir, config)
+      self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=config.log.keep)
+      self.host = {"env_steps": 0, "stage": STAGE_COLLECT, "pretrain_epoch": 0, "rollouts": 0,
+                   "episodes": 0, "wall_s": 0.0, "best_eval": None, "last_eval": None, "last_eval_step": 0,
+                   "rng": None, "saves": 0, **pretrain_host()}
+      self.rng = np.random.default_rng(int(config.seed) + 7919)
+      restored = self.checkpointer.restore_intact(self.state)  # falls back past corrupt checkpoints
+    except BaseException:
+      self.actor.close()
+      if self.checkpointer is not None:
+        self.checkpointer.close()
+      raise
+    resume = None
+    if restored is not None:
+      resume, self.state, host, replay = restored
       self.host.update(host)
       self.rng.bit_generator.state = host["rng"]
       if replay is not None:
         self.replay.load_state_dict(replay)
-      log.info("resumed %s at env step %d (stage %s)", workdir, self.host["env_steps"], self.host["stage"])
+      log.info("resumed %s from checkpoint %d at env step %d (stage %s)", workdir, resume, self.env_steps,
+               self.host["stage"])
     self.metrics = metrics_lib.MetricsWriter(
-        self.workdir, config.log.tensorboard, resume_step=None if resume is None else self.env_steps)
+        self.workdir, config.log.tensorboard, resume_step=None if resume is None else self.env_steps,
+        resume_records=None if resume is None else self.host.get("metrics_records"))
     self.eval_env_fn = env_fn
     self.resumed_from = resume
     self._last_ckpt_step = self.host["env_steps"]
@@ -211,6 +282,7 @@ class Trainer:
     # Checkpoints are numbered by save, not by env step: the end of Stage 1's collection
     # and the end of its pre-training share an env step. host["env_steps"] has the step.
     self.host["saves"] += 1
+    self.host["metrics_records"] = self.metrics.count  # the exact cut-back of metrics.jsonl on resume
     self.checkpointer.save(self.host["saves"], self.state, self.host, replay, eval_return)
     self._last_ckpt_step = self.env_steps
 
@@ -264,24 +336,29 @@ class Trainer:
       self.host["env_steps"] += steps
       self._log_episodes(data)
       bar.update(steps)
+      if self.env_steps < t.pretrain_steps and self.env_steps - self._last_ckpt_step >= self.config.log.checkpoint_every:
+        self.save()
     if stop.set:
       return
     if self.host["stage"] == STAGE_COLLECT:
       self.host["stage"] = STAGE_PRETRAIN
       self.save()
+    every = int(self.config.log.get("pretrain_checkpoint_every", 0))
     while self.host["pretrain_epoch"] < t.pretrain_epochs and not stop.set:
-      tick = time.perf_counter()
-      ms = []
-      for batch in self._epoch_batches():
+      epoch = PretrainEpoch(self.host, self.rng)
+      for batch in epoch.batches(self._epoch_batches()):
         self.state, m = self.learner.pretrain_step(self.state, batch)
-        ms.append(m)
+        epoch.add(jax.device_get(m))
         if stop.set:
-          break
+          break  # the stop checkpoint resumes this epoch at its next batch
+        if every and self.host["pretrain_updates"] % every == 0:
+          epoch.pause()
+          self.save()
       if stop.set:
-        break  # an unfinished epoch is redone on resume
+        epoch.pause()
+        break
       self.host["pretrain_epoch"] += 1
-      summary = {k: float(np.mean([float(m[k]) for m in ms])) for k in ms[0]} if ms else {}
-      summary.update({"pretrain/epoch": self.host["pretrain_epoch"], "pretrain/epoch_s": time.perf_counter() - tick})
+      summary = epoch.finish()
       self.metrics.write(self.env_steps, {f"pretrain/{k}" if "/" not in k else k: v for k, v in summary.items()})
       bar.set_postfix_str(f"pretrain epoch {self.host['pretrain_epoch']}/{t.pretrain_epochs}")
     if not stop.set:

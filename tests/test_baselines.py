@@ -375,7 +375,7 @@ def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'sac_stack'"):
     sac_stack.train(_tiny("smoke_sac_stack"), str(wd), progress=False)
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
-    trainer.Trainer(_tiny("smoke"), str(wd), progress=False)
+    trainer.Trainer(_tiny("smoke", **{"train.pretrain_steps": 256}), str(wd), progress=False)
   with pytest.raises(ValueError, match="frame-stack baseline"):
     trainer.train(_tiny("smoke_ppo_stack"), str(tmp_path / "other"), progress=False)
 
@@ -383,6 +383,7 @@ def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
 def test_workdirs_from_before_algo_existed_still_resume(tmp_path):
   c = _tiny("smoke")
   ckpt_lib.write_config(tmp_path, c)
+  (tmp_path / "checkpoints" / "1").mkdir(parents=True)  # a workdir without a checkpoint binds no config
   saved = json.loads((tmp_path / "config.json").read_text())
   del saved["algo"], saved["env"]["frame_stack"], saved["sac"]
   (tmp_path / "config.json").write_text(json.dumps(saved))

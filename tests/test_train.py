@@ -2,12 +2,14 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -84,23 +86,187 @@ def test_run_writes_logs_checkpoints_and_refuses_another_config(tmp_path):
   assert sorted(p.name for p in (wd / "checkpoints").iterdir()) == before
 
 
-def test_corrupt_checkpoint_is_refused(tmp_path):
-  wd = tmp_path / "run"
-  c = _tiny(**{"train.total_steps": 1024})  # Stage 1 only
-  trainer.train(c, str(wd), progress=False)
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+  """A finished `_tiny()` run (Stage 1 and 2, evaluations, several checkpoints); copy it before changing it."""
+  wd = tmp_path_factory.mktemp("finished") / "run"
+  trainer.train(_tiny(), str(wd), progress=False)
+  return wd
+
+
+def _copy(wd, tmp_path) -> Path:
+  out = tmp_path / "copy"
+  shutil.copytree(wd, out)
+  return out
+
+
+def _steps(wd) -> list:
   ckpt = ckpt_lib.Checkpointer(wd, create=False)
-  step = ckpt.latest_step()
-  ckpt.close()
-  # Truncate every array file of the train state.
-  state_dir = wd / "checkpoints" / str(step) / "state"
-  files = [p for p in state_dir.rglob("*") if p.is_file() and p.stat().st_size > 0]
-  assert files
-  for p in files:
-    p.write_bytes(b"\0" * 7)
-  with pytest.raises(ckpt_lib.CheckpointError, match="corrupt"):
-    trainer.train(c, str(wd), progress=False)
-  with pytest.raises(ckpt_lib.CheckpointError, match="corrupt"):
-    export.load_agent(wd)
+  try:
+    return ckpt.all_steps(), ckpt.latest_step(), ckpt.best_step()
+  finally:
+    ckpt.close()
+
+
+def _close(t) -> None:
+  t.actor.close()
+  t.metrics.close()
+  t.checkpointer.close()
+
+
+def _evaluate_cli(*args):
+  cmd = [sys.executable, str(ROOT / "bin" / "evaluate.py"), *map(str, args)]
+  return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def _error_line(done) -> str:
+  """The one `error: ...` line of a refused command (stderr has nothing else but absl's log lines)."""
+  assert done.returncode == 2, done.stderr[-3000:]
+  lines = [l for l in done.stderr.splitlines() if l.strip() and not l.startswith(("I", "W", "WARNING:", "INFO:"))]
+  assert len(lines) == 1 and lines[0].startswith("error: "), done.stderr[-3000:]
+  assert "Traceback" not in done.stderr and "Event loop is closed" not in done.stderr
+  return lines[0]
+
+
+def test_a_garbled_latest_checkpoint_is_refused_by_evaluation_and_skipped_by_a_resume(finished_run, tmp_path, caplog):
+  wd = _copy(finished_run, tmp_path)
+  steps, latest, best = _steps(wd)
+  assert len(steps) >= 2
+  from test_checkpoint import garble
+  garble(wd / "checkpoints" / str(latest))  # 256 bytes XORed in the middle of a state file
+  with pytest.raises(ckpt_lib.CheckpointError, match=rf"checkpoint {latest} .*corrupt"):
+    export.load_agent(wd, step=latest)
+  line = _error_line(_evaluate_cli("--workdir", wd, "--step", latest))
+  assert f"checkpoint {latest}" in line and "corrupt" in line
+  c = _tiny(**{"train.total_steps": 4096})  # resume to go further
+  with caplog.at_level("WARNING"):
+    t = trainer.Trainer(c, str(wd), progress=False)
+  try:
+    previous = max(s for s in steps if s != latest)
+    assert t.resumed_from == previous
+    assert f"skipping checkpoint {latest}" in caplog.text
+    assert latest not in t.checkpointer.all_steps()
+    assert (wd / ckpt_lib.QUARANTINE_DIR).is_dir()
+    assert np.all([np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(t.state.params)])
+  finally:
+    _close(t)
+
+
+def test_a_garbled_best_checkpoint_is_refused_naming_its_step(finished_run, tmp_path):
+  wd = _copy(finished_run, tmp_path)
+  _, _, best = _steps(wd)
+  from test_checkpoint import garble
+  garble(wd / "checkpoints" / str(best))
+  with pytest.raises(ckpt_lib.CheckpointError, match=rf"checkpoint {best} .*corrupt"):
+    export.load_agent(wd)  # the default: the best checkpoint
+
+
+def test_evaluate_refuses_bad_arguments_and_a_corrupt_metrics_file_in_one_line(finished_run, tmp_path):
+  wd = _copy(finished_run, tmp_path)
+  assert "--episodes must be >= 1" in _error_line(_evaluate_cli("--workdir", wd, "--episodes", 0))
+  assert "--episodes must be >= 1" in _error_line(_evaluate_cli("--workdir", wd, "--episodes", -3))
+  assert "--seeds is empty" in _error_line(_evaluate_cli("--workdir", wd, "--seeds="))
+  _, latest, _ = _steps(wd)
+  (wd / "checkpoints" / str(latest) / "metrics" / "metrics").write_text('{"eval_return": 1')
+  line = _error_line(_evaluate_cli("--workdir", wd))
+  assert f"checkpoint {latest} has a corrupt metrics file" in line
+
+
+def test_a_failed_first_start_leaves_the_workdir_untouched(tmp_path):
+  wd = tmp_path / "run"
+  with pytest.raises(ValueError, match="unknown environment"):
+    trainer.Trainer(_with(env_name="no_such_env"), str(wd), progress=False)
+  with pytest.raises(ValueError, match="env.image_size must be divisible"):
+    trainer.Trainer(_tiny(**{"env.image_size": 36}), str(wd), progress=False)
+  assert not wd.exists() or not any(wd.iterdir())
+  # A config.json left by an older version's failed start, with no checkpoint beside it, binds nothing.
+  ckpt_lib.write_config(wd, _tiny(**{"loss.beta": 3.0}))
+  t = trainer.Trainer(_tiny(), str(wd), progress=False)
+  try:
+    assert t.resumed_from is None
+  finally:
+    _close(t)
+  assert json.loads((wd / "config.json").read_text())["loss"]["beta"] == _tiny().loss.beta
+
+
+def _with(**top):
+  c = _tiny()
+  for k, v in top.items():
+    c[k] = v
+  return c
+
+
+def _read_only_dir(tmp_path) -> Path:
+  """A folder this process cannot create files in (root ignores permission bits, but not sysfs)."""
+  if os.geteuid() != 0:
+    d = tmp_path / "read_only"
+    d.mkdir()
+    d.chmod(0o555)
+    return d
+  if Path("/sys/kernel").is_dir():
+    return Path("/sys/kernel")
+  pytest.skip("no folder that root cannot write to")
+
+
+def test_an_unwritable_checkpoints_folder_is_reported_at_start(tmp_path):
+  wd = tmp_path / "run"
+  wd.mkdir()
+  (wd / "checkpoints").symlink_to(_read_only_dir(tmp_path), target_is_directory=True)
+  tick = time.perf_counter()
+  with pytest.raises(ckpt_lib.CheckpointError, match=r"checkpoints is not writable"):
+    trainer.Trainer(_tiny(), str(wd), progress=False)
+  assert time.perf_counter() - tick < 120
+  assert not (wd / "config.json").exists() and not (wd / metrics.METRICS_FILE).exists()
+
+
+def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path, monkeypatch):
+  """A crash during pre-training (no stop checkpoint, as kill -9) loses at most log.pretrain_checkpoint_every
+  updates; the resumed Stage 1 ends with the params and log of an uninterrupted one."""
+  c = _tiny(**{"train.pretrain_epochs": 2, "log.pretrain_checkpoint_every": 4})
+
+  def stage1(wd, crash_after=None):
+    t = trainer.Trainer(c, str(wd), progress=False)
+    calls = [0]
+    if crash_after is not None:
+      step = t.learner.pretrain_step
+
+      def crashing(state, batch):
+        calls[0] += 1
+        if calls[0] > crash_after:
+          raise RuntimeError("simulated crash")
+        return step(state, batch)
+      t.learner.pretrain_step = crashing
+    try:
+      t._stage1(trainer._StopFlag(), _NoBar())
+      return t, jax.device_get(t.state.params)
+    finally:
+      _close(t)
+
+  t_ref, ref = stage1(tmp_path / "ref")
+  updates = t_ref.host["pretrain_updates"]
+  assert updates > 10 and t_ref.host["stage"] == "joint"
+  with pytest.raises(RuntimeError, match="simulated crash"):
+    stage1(tmp_path / "run", crash_after=10)  # mid-epoch 1, after the checkpoint at update 8
+  t = trainer.Trainer(c, str(tmp_path / "run"), progress=False)
+  try:
+    assert t.host["stage"] == "pretrain" and t.host["pretrain_updates"] == 8 and t.host["pretrain_batch"] > 0
+  finally:
+    _close(t)
+  t2, got = stage1(tmp_path / "run")
+  assert t2.host["pretrain_updates"] == updates
+  for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  strip = lambda rs: [{k: v for k, v in r.items() if not k.endswith("_s")} for r in rs]
+  assert strip(metrics.read_metrics(tmp_path / "run")) == strip(metrics.read_metrics(tmp_path / "ref"))
+  assert [r["pretrain/epoch"] for r in metrics.read_metrics(tmp_path / "run") if "pretrain/epoch" in r] == [1, 2]
+
+
+class _NoBar:
+  def update(self, n):
+    pass
+
+  def set_postfix_str(self, s):
+    pass
 
 
 def test_missing_checkpoint_and_config_errors(tmp_path):

@@ -91,13 +91,23 @@ class StackTrainer:
     self.config = config
     self.workdir = Path(workdir)
     self.progress = progress
-    ckpt_lib.write_config(self.workdir, config)
+    # Nothing is written to the workdir until the envs and networks are built.
+    ckpt_lib.check_config(self.workdir, config)
     t = config.train
     self.k = int(config.env.frame_stack)
     env_fn = lfa_trainer.make_env_fn(config)
     self.eval_env_fn = env_fn
     env_fns = [functools.partial(env_fn, lfa_trainer.train_env_seed(config, i)) for i in range(t.num_envs)]
     self.vec = VectorEnv(env_fns, t.env_workers, restart_seed=int(config.seed))
+    try:
+      self._start_workdir()
+    except BaseException:
+      self.vec.close()
+      raise
+
+  def _start_workdir(self) -> None:
+    """Builds the state, then writes config.json and restores the newest intact checkpoint (if any)."""
+    config, t, workdir = self.config, self.config.train, self.workdir
     self.action_space = self.vec.single_action_space
     self.action_spec = nets.ActionSpec.from_space(self.action_space)
     self.obs_shape = framestack.stacked_shape(self.vec.obs_shape, self.k)
@@ -106,10 +116,17 @@ class StackTrainer:
     self.state = self.build_state()
     self.host = {"algo": self.algo, "env_steps": 0, "iterations": 0, "episodes": 0, "wall_s": 0.0,
                  "best_eval": None, "last_eval": None, "last_eval_step": 0, "rng": None, "saves": 0}
+    ckpt_lib.check_writable(self.workdir, self.workdir / ckpt_lib.CHECKPOINT_DIR)
+    ckpt_lib.write_config(self.workdir, config)
     self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=config.log.keep)
-    resume = self.checkpointer.latest_step()
-    if resume is not None:
-      state, host, replay = self.checkpointer.restore(self.state, resume)
+    try:
+      restored = self.checkpointer.restore_intact(self.state)  # falls back past corrupt checkpoints
+    except BaseException:
+      self.checkpointer.close()
+      raise
+    resume = None if restored is None else restored[0]
+    if restored is not None:
+      _, state, host, replay = restored
       ckpt_lib.check_algo(host, self.algo, self.checkpointer.directory / str(resume))
       self.state = state
       self.host.update(host)
@@ -117,8 +134,9 @@ class StackTrainer:
       if replay is not None:
         self.load_replay(replay)
       log.info("resumed %s at env step %d", workdir, self.env_steps)
-    self.metrics = metrics_lib.MetricsWriter(self.workdir, config.log.tensorboard,
-                                             resume_step=None if resume is None else self.env_steps)
+    self.metrics = metrics_lib.MetricsWriter(
+        self.workdir, config.log.tensorboard, resume_step=None if resume is None else self.env_steps,
+        resume_records=None if resume is None else self.host.get("metrics_records"))
     self._last_ckpt_step = self.env_steps
     self._start = time.perf_counter()
     self._wall0 = float(self.host["wall_s"])
@@ -193,6 +211,7 @@ class StackTrainer:
     self.host["wall_s"] = self.wall_s()
     self.host["rng"] = self.rng.bit_generator.state
     self.host["saves"] += 1
+    self.host["metrics_records"] = self.metrics.count  # the exact cut-back of metrics.jsonl on resume
     replay = self.replay_state() if self.config.log.save_replay else None
     self.checkpointer.save(self.host["saves"], self.state, self.host, replay, eval_return)
     self._last_ckpt_step = self.env_steps
