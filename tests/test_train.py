@@ -276,43 +276,73 @@ def test_missing_checkpoint_and_config_errors(tmp_path):
     load_config_file("no_such_config")
 
 
-def _wait_for(predicate, timeout):
+def _wait_for(predicate, timeout, poll=0.5):
   deadline = time.time() + timeout
   while time.time() < deadline:
     if predicate():
       return True
-    time.sleep(0.5)
+    time.sleep(poll)
   return False
 
 
-@pytest.mark.slow
-def test_kill_9_then_resume(tmp_path):
-  """A run killed with SIGKILL mid-way resumes from its last finished checkpoint and ends with unique log steps."""
-  wd = tmp_path / "run"
-  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", str(ROOT / "configs" / "smoke.py"),
-         "--workdir", str(wd), "--noprogress", "--config.train.total_steps=4096",
-         "--config.train.pretrain_steps=1024", "--config.train.pretrain_epochs=1", "--config.eval.every=4096",
-         "--config.eval.episodes=2", "--config.log.checkpoint_every=512", "--config.train.rep_every=256"]
-  env = dict(os.environ, PYTHONUNBUFFERED="1")
+def _kill_when(cmd, env, ready, timeout=300):
+  """Starts `cmd`, SIGKILLs it once `ready()` holds."""
   proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   try:
-    def joint_checkpoint():
-      recs = metrics.read_metrics(wd)
-      return any("ppo/loss" in r and r["step"] >= 2048 for r in recs)
-    assert _wait_for(joint_checkpoint, 300), "the run made no progress"
+    assert _wait_for(ready, timeout, poll=0.1), "the run made no progress"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
   finally:
     if proc.poll() is None:
       proc.kill()
-  killed_at = max(r["step"] for r in metrics.read_metrics(wd))
-  assert killed_at < 4096
+
+
+def _record_id(r) -> tuple:
+  """What makes a metrics record unique: its step, its kind (its keys) and its pre-training epoch."""
+  return r["step"], tuple(sorted(r)), r.get("pretrain/epoch")
+
+
+def _latest_host(wd) -> dict:
+  steps = [int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()]
+  return json.loads((wd / "checkpoints" / str(max(steps)) / "host" / "metadata").read_text())
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume(tmp_path):
+  """A run killed with SIGKILL in Stage 1's pre-training, then again in Stage 2, resumes from its last finished
+  checkpoint each time (mid-epoch in Stage 1) and ends with no record of any kind duplicated or lost."""
+  wd = tmp_path / "run"
+  epochs = 12
+  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", str(ROOT / "configs" / "smoke.py"),
+         "--workdir", str(wd), "--noprogress", "--config.train.total_steps=4096",
+         "--config.train.pretrain_steps=1024", f"--config.train.pretrain_epochs={epochs}", "--config.eval.every=2048",
+         "--config.eval.episodes=2", "--config.log.checkpoint_every=512", "--config.train.rep_every=256",
+         "--config.log.pretrain_checkpoint_every=8"]
+  env = dict(os.environ, PYTHONUNBUFFERED="1")
+
+  def mid_pretraining():
+    recs = metrics.read_metrics(wd)
+    return any("pretrain/epoch" in r and r["pretrain/epoch"] >= 2 for r in recs)
+  _kill_when(cmd, env, mid_pretraining)
+  host = _latest_host(wd)
+  assert host["stage"] == "pretrain" and host["pretrain_updates"] > 0, "not killed during pre-training"
+  assert not any("ppo/loss" in r for r in metrics.read_metrics(wd))
+
+  def joint_checkpoint():
+    return any("ppo/loss" in r and r["step"] >= 2560 for r in metrics.read_metrics(wd))
+  _kill_when(cmd, env, joint_checkpoint)
+  assert max(r["step"] for r in metrics.read_metrics(wd)) < 4096
   done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-2000:]
   recs = metrics.read_metrics(wd)
+  ids = [_record_id(r) for r in recs]
+  dupes = sorted({i for i in ids if ids.count(i) > 1})
+  assert not dupes, f"records duplicated by the resumes: {dupes[:5]}"
+  assert [r["pretrain/epoch"] for r in recs if "pretrain/epoch" in r] == list(range(1, epochs + 1))
   ppo_steps = [r["step"] for r in recs if "ppo/loss" in r]
-  assert ppo_steps == sorted(set(ppo_steps)), "metrics were duplicated by the resume"
-  assert ppo_steps[-1] == 4096
+  assert ppo_steps == list(range(1024 + 512, 4097, 512))
+  assert [r["step"] for r in recs if "eval/return_mean" in r] == [2048, 4096]
+  assert [r["step"] for r in recs] == sorted(r["step"] for r in recs)
   assert "'env_steps': 4096" in done.stdout
 
 
@@ -344,3 +374,37 @@ def _fresh_state(wd):
   state = trainer.build(config, env.action_space)
   env.close()
   return state
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("eval.every", 0, r"eval.every must be an integer >= 1"),
+    ("train.rep_every", 0, r"train.rep_every must be an integer >= 1"),
+    ("train.total_steps", 512, r"train.total_steps \(512\) must be > train.pretrain_steps \(1024\)"),
+    ("train.total_steps", 1024, r"train.total_steps \(1024\) must be > train.pretrain_steps"),
+    ("train.num_envs", 0, r"train.num_envs must be an integer >= 1"),
+    ("eval.episodes", -1, r"eval.episodes must be an integer >= 1"),
+    ("log.checkpoint_every", 0, r"log.checkpoint_every must be an integer >= 1"),
+    ("log.keep", 0, r"log.keep must be an integer >= 1"),
+    ("loss.gamma", 1.5, r"loss.gamma must be a number >= 0 and <= 1"),
+    ("optim.lr", 0.0, r"optim.lr must be a number > 0"),
+    ("env.image_size", 36, r"env.image_size must be divisible by 2 \*\* len\(net.channels\) = 8"),
+])
+def test_validate_names_the_field_and_its_range_before_anything_runs(tmp_path, field, value, message):
+  with pytest.raises(ValueError, match=message):
+    trainer.Trainer(_tiny(**{field: value}), str(tmp_path / "run"), progress=False)
+  assert not (tmp_path / "run").exists()
+
+
+def _train_cli(wd, *overrides):
+  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", str(ROOT / "configs" / "smoke.py"),
+         "--workdir", str(wd), "--noprogress", *overrides]
+  return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def test_train_cli_refuses_mistakes_in_one_line_with_exit_2(tmp_path):
+  wd = tmp_path / "run"
+  line = _error_line(_train_cli(wd, "--config.train.nonexistent=1"))
+  assert "unknown config key 'nonexistent' in --config.train.nonexistent" in line
+  assert "eval.every must be an integer >= 1" in _error_line(_train_cli(wd, "--config.eval.every=0"))
+  assert "unknown environment" in _error_line(_train_cli(wd, "--config.env_name=no_such_env"))
+  assert not wd.exists()
