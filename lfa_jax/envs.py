@@ -132,6 +132,12 @@ class DoomEnv(gym.Env):
   terminated when the player dies (or the map ends), truncated on the
   episode timeout. info: the cfg's game variables, e.g. {"health": 100.0}.
   After the episode ends the last frame is repeated.
+
+  The timeout (the cfg's, or `episode_timeout`) is counted here, not by the
+  engine: once the engine ends an episode `get_state()` is None, so the frame at
+  a timeout would be lost. The step that reaches the timeout holds the action
+  only for the tics left, and its observation is the true frame at the
+  timeout, which the truncation bootstrap needs.
   """
 
   metadata = {"render_modes": []}
@@ -166,8 +172,8 @@ class DoomEnv(gym.Env):
     game.set_sound_enabled(False)
     game.set_audio_buffer_enabled(False)
     game.set_mode(vzd.Mode.PLAYER)
-    if episode_timeout is not None:
-      game.set_episode_timeout(episode_timeout)
+    self.episode_timeout = int(game.get_episode_timeout() if episode_timeout is None else episode_timeout)
+    game.set_episode_timeout(0)  # counted by step() (class docstring); 0 means none
     game.init()
     self.game = game
     self._variables = tuple(game.get_available_game_variables())
@@ -179,6 +185,7 @@ class DoomEnv(gym.Env):
     self.observation_space = gym.spaces.Box(0, 255, (image_size, image_size, 1), np.uint8)
     self.action_space = gym.spaces.Discrete(len(self._actions))
     self._last_obs = np.zeros(self.observation_space.shape, np.uint8)
+    self._ended = True  # until the first reset
 
   def _observe(self) -> np.ndarray:
     """[S, S, 1] uint8 frame of the current state (last frame once finished)."""
@@ -198,18 +205,22 @@ class DoomEnv(gym.Env):
     super().reset(seed=seed)
     self.game.set_seed(int(self.np_random.integers(2**31 - 1)))
     self.game.new_episode()
+    self._ended = False
     return self._observe(), self._info()
 
   def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
     if not self.action_space.contains(action):
       raise ValueError(f"action must be in [0, {self.action_space.n}), got {action!r}")
-    if self.game.is_episode_finished():
+    if self._ended or self.game.is_episode_finished():
       raise RuntimeError("step() after the episode ended; call reset()")
-    reward = float(self.game.make_action(self._actions[int(action)], self.frame_skip))
-    terminated = truncated = False
-    if self.game.is_episode_finished():
-      truncated = self.game.is_episode_timeout_reached() and not self.game.is_player_dead()
-      terminated = not truncated
+    tics = self.frame_skip
+    if self.episode_timeout:
+      tics = max(1, min(tics, self.episode_timeout - self.game.get_episode_time()))
+    reward = float(self.game.make_action(self._actions[int(action)], tics))
+    terminated = self.game.is_episode_finished()  # the player died or the map ended
+    truncated = (not terminated and self.episode_timeout > 0
+                 and self.game.get_episode_time() >= self.episode_timeout)
+    self._ended = terminated or truncated
     return self._observe(), reward, terminated, truncated, self._info()
 
   def close(self):

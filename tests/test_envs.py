@@ -331,3 +331,130 @@ def test_missing_box2d(monkeypatch):
   monkeypatch.setitem(sys.modules, "Box2D", None)
   with pytest.raises(ImportError, match=r"pip install 'gymnasium\[box2d\]'"):
     envs.make_env("carracing", 0)
+
+
+# ------------------------------------------------------------- episode ends
+
+
+class _ScriptedDoomGame:
+  """A stand-in DoomGame: the screen's value is the episode tic; the engine's own timeout and a death at
+  `death_tic` end the episode as ViZDoom does, after which get_state() is None."""
+
+  death_tic = None
+
+  def __init__(self):
+    self.timeout, self.time, self.finished = 0, 0, True
+
+  def load_config(self, path):
+    self.timeout = 0
+
+  def get_available_buttons(self):
+    return [type("B", (), {"name": "MOVE_LEFT"}), type("B", (), {"name": "MOVE_RIGHT"})]
+
+  def get_available_game_variables(self):
+    return []
+
+  def __getattr__(self, name):  # the setters __init__ calls
+    if name.startswith("set_") or name == "init" or name == "close":
+      return lambda *a: None
+    raise AttributeError(name)
+
+  def set_episode_timeout(self, tics):
+    self.timeout = tics
+
+  def get_episode_timeout(self):
+    return self.timeout
+
+  def new_episode(self):
+    self.time, self.finished = 0, False
+
+  def get_episode_time(self):
+    return self.time
+
+  def is_episode_finished(self):
+    return self.finished
+
+  def is_player_dead(self):
+    return self.death_tic is not None and self.time >= self.death_tic
+
+  def is_episode_timeout_reached(self):
+    return bool(self.timeout) and self.time >= self.timeout
+
+  def make_action(self, action, tics):
+    for _ in range(tics):
+      self.time += 1
+      if self.is_player_dead() or self.is_episode_timeout_reached():
+        self.finished = True
+        break
+    return 1.0
+
+  def get_state(self):
+    if self.finished:
+      return None
+    return type("S", (), {"screen_buffer": np.full((120, 160, 3), self.time, np.uint8)})
+
+
+def _scripted_doom(monkeypatch, death_tic=None, **kwargs):
+  game = type("Game", (_ScriptedDoomGame,), {"death_tic": death_tic})
+  fake = type("vizdoom", (), {"DoomGame": game, "scenarios_path": "/nowhere",
+                              "ScreenResolution": type("R", (), {"RES_160X120": 0}),
+                              "ScreenFormat": type("F", (), {"RGB24": 0}), "Mode": type("M", (), {"PLAYER": 0})})
+  monkeypatch.setattr(envs, "_import_vizdoom", lambda: fake)
+  return envs.DoomEnv("scripted.cfg", ("MOVE_LEFT", "MOVE_RIGHT"), image_size=8, **kwargs)
+
+
+def test_doom_timeout_ends_with_the_true_final_frame(monkeypatch):
+  env = _scripted_doom(monkeypatch, frame_skip=4, episode_timeout=10)
+  obs, _ = env.reset(seed=0)
+  assert obs[0, 0, 0] == 0
+  frames, ends = [], []
+  while True:
+    obs, reward, terminated, truncated, _ = env.step(0)
+    frames.append(int(obs[0, 0, 0]))
+    ends.append((terminated, truncated))
+    if terminated or truncated:
+      break
+  assert frames == [4, 8, 10]  # the last step holds the action for the 2 tics left; its frame is tic 10's
+  assert ends[-1] == (False, True) and not any(any(e) for e in ends[:-1])
+  with pytest.raises(RuntimeError, match="after the episode ended"):
+    env.step(0)
+  env.reset()
+  assert env.step(1)[0][0, 0, 0] == 4  # a new episode
+
+
+def test_doom_death_is_a_termination_even_at_the_timeout_tic(monkeypatch):
+  env = _scripted_doom(monkeypatch, death_tic=10, frame_skip=4, episode_timeout=10)
+  env.reset(seed=0)
+  results = [env.step(0) for _ in range(3)]
+  assert [r[2:4] for r in results] == [(False, False), (False, False), (True, False)]
+  assert results[-1][0][0, 0, 0] == 8  # the frame after death is not observable: the last one is repeated
+
+
+def test_doom_timeout_matches_the_engines_episode_length():
+  """The wrapper's own timeout ends the episode at the tic ViZDoom's would; its final frame is a new one."""
+  vzd = pytest.importorskip("vizdoom")
+  game = vzd.DoomGame()
+  game.load_config(os.path.join(vzd.scenarios_path, "take_cover.cfg"))
+  game.set_window_visible(False)
+  game.set_episode_timeout(50)
+  game.init()
+  game.set_seed(3)
+  game.new_episode()
+  engine_steps = 0
+  while not game.is_episode_finished():
+    game.make_action([1.0, 0.0], 4)
+    engine_steps += 1
+  assert game.is_episode_timeout_reached()
+  game.close()
+  env = envs.DoomEnv("take_cover.cfg", ("MOVE_LEFT", "MOVE_RIGHT"), frame_skip=4, episode_timeout=50)
+  prev, _ = env.reset(seed=3)
+  steps = 0
+  while True:
+    obs, _, terminated, truncated, _ = env.step(0)
+    steps += 1
+    if terminated or truncated:
+      break
+    prev = obs
+  env.close()
+  assert (terminated, truncated) == (False, True) and steps == engine_steps == 13
+  assert not np.array_equal(obs, prev)
