@@ -435,7 +435,9 @@ def test_doom_timeout_matches_the_engines_episode_length():
   vzd = pytest.importorskip("vizdoom")
   game = vzd.DoomGame()
   game.load_config(os.path.join(vzd.scenarios_path, "take_cover.cfg"))
+  game.set_doom_config_path(envs._DOOM_INI)  # not ./_vizdoom.ini
   game.set_window_visible(False)
+  game.set_sound_enabled(False)
   game.set_episode_timeout(50)
   game.init()
   game.set_seed(3)
