@@ -38,10 +38,12 @@ Faults. When a worker process dies or hangs, its envs are restarted with fresh
 seeds (see `lfa_jax.vector`). The step t whose transition was lost is kept in
 the rollout with crashed[t] = True and labelled as an episode cut by
 truncation at the last good observation obs[t]: reward 0, terminated False,
-truncated True and final_values[t] = values[t] (bootstrap from the value of
-that last good observation). Step t+1 is the first step of a fresh episode
-(is_first True). A cut episode is not reported in episode_return/length. A
-learner that prefers to drop such rows can mask the losses with ~crashed.
+truncated True and final_values[t] = values[t] (the value of that last good
+observation). Step t+1 is the first step of a fresh episode (is_first True). A
+cut episode is not reported in episode_return/length. `rollout_targets` gives
+step t advantage 0 (so step t-1 bootstraps from V(obs[t])) and mask 0: the
+learner leaves it out of PPO and of the policy samples of the representation
+update; the replay forms no pair from it (obs[t+1] starts an episode).
 
 Worker processes start with the 'spawn' method (fork is unsafe beside JAX's
 threads), so a script that builds an Actor with num_workers > 0 must keep its
@@ -207,6 +209,7 @@ class GaeInputs(NamedTuple):
   rewards: np.ndarray  # f32[T, N]
   discounts: np.ndarray  # f32[T, N]
   values: np.ndarray  # f32[T + 1, N]
+  mask: Optional[np.ndarray] = None  # f32[T, N]: 0 at crashed steps, to leave out of the losses
 
 
 def rollout_targets(rollout: Rollout, gamma: float) -> GaeInputs:
@@ -219,12 +222,19 @@ def rollout_targets(rollout: Rollout, gamma: float) -> GaeInputs:
   An episode end zeroes the discount, so values[t+1] (the next episode's first
   observation) never leaks into step t; a truncated episode instead gets the
   value of its true final observation through the reward.
+
+  A crashed step t (its transition is lost) gets rewards' = values[t], so its
+  advantage is 0 and step t-1's GAE stops at V(obs[t]), and mask 0, so the
+  losses leave it out. (A truncation there would add (gamma - 1) V(obs[t]).)
   """
   cut = rollout.truncated & ~rollout.terminated
   rewards = rollout.rewards + gamma * rollout.final_values * cut
-  discounts = gamma * (1.0 - (rollout.terminated | rollout.truncated))
+  crashed = np.asarray(rollout.crashed, bool)
+  rewards = np.where(crashed, rollout.values, rewards)
+  discounts = gamma * (1.0 - (rollout.terminated | rollout.truncated | crashed))
   values = np.concatenate([rollout.values, rollout.last_value[None]], axis=0)
-  return GaeInputs(rewards.astype(np.float32), discounts.astype(np.float32), values.astype(np.float32))
+  return GaeInputs(rewards.astype(np.float32), discounts.astype(np.float32), values.astype(np.float32),
+                   (~crashed).astype(np.float32))
 
 
 # -- action spaces ---------------------------------------------------------------------

@@ -51,7 +51,10 @@ class Rollout(NamedTuple):
   clipping); logp, values, rewards, discounts [T, N]; last_value [N]. Rewards already
   include the bootstrap gamma * V(final obs) at time-limit truncations; discounts are
   gamma * (1 - done). noise_std [T, N] is the exploration noise std each action was drawn
-  with (logp is under N(loc, std^2 + noise_std^2)); None means no noise.
+  with (logp is under N(loc, std^2 + noise_std^2)); None means no noise. mask [T, N] is 0
+  at steps left out of the loss (lost to an environment crash; `actor.rollout_targets`
+  makes their advantage 0, so the GAE of the steps before them bootstraps from their
+  value); None means every step counts.
   """
   x: jax.Array
   actions: jax.Array
@@ -61,6 +64,7 @@ class Rollout(NamedTuple):
   discounts: jax.Array
   last_value: jax.Array
   noise_std: Any = None
+  mask: Any = None
 
 
 class ActOutput(NamedTuple):
@@ -143,7 +147,8 @@ def _ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, 
     raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
   flat = jax.tree_util.tree_map(
       lambda a: a.reshape(size, *a.shape[2:]),
-      losses.PPOBatch(rollout.x, rollout.actions, rollout.logp, advantages, returns, rollout.noise_std))
+      losses.PPOBatch(rollout.x, rollout.actions, rollout.logp, advantages, returns, rollout.noise_std,
+                      rollout.mask))
 
   def minibatch_step(carry, mb):
     params, opt_state, ok_all = carry

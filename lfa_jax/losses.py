@@ -136,6 +136,8 @@ class PPOBatch(NamedTuple):
 
   noise_std [M]: the std of the exploration noise each continuous action was drawn with, so
   that the old and the new logp are both under N(loc, std^2 + noise_std^2); None: no noise.
+  mask [M]: 1 for a sample that counts, 0 for one left out of every term (a step lost to an
+  environment crash); None: all count.
   """
   x: jax.Array
   actions: jax.Array
@@ -143,6 +145,7 @@ class PPOBatch(NamedTuple):
   advantages: jax.Array
   returns: jax.Array
   noise_std: Any = None
+  mask: Any = None
 
 
 def ppo_loss(params: nets.Params, batch: PPOBatch, clip: float, value_coef: float, entropy_coef: float,
@@ -154,28 +157,36 @@ def ppo_loss(params: nets.Params, batch: PPOBatch, clip: float, value_coef: floa
   logp. The entropy is the policy's own, without the noise.
   """
   chex.assert_rank([batch.logp, batch.advantages, batch.returns], 1)
+  if batch.mask is None:
+    mean = jnp.mean
+  else:  # masked samples count nowhere, the advantage normalisation included
+    w = batch.mask.astype(jnp.float32)
+    mean = lambda v: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
   dist = nets.policy(params, batch.x)
   logp = nets.log_prob(dist, batch.actions, batch.noise_std)
   adv = batch.advantages
-  if normalize_advantages:
+  if normalize_advantages and batch.mask is None:
     adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+  elif normalize_advantages:
+    centred = adv - mean(adv)
+    adv = centred / (jnp.sqrt(mean(centred ** 2)) + 1e-8)
   log_ratio = logp - batch.logp
   ratio = jnp.exp(log_ratio)
   surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * adv)
-  policy_loss = -jnp.mean(surrogate)
-  value_loss = 0.5 * jnp.mean((nets.value(params, batch.x) - batch.returns) ** 2)
-  ent = jnp.mean(nets.entropy(dist))
+  policy_loss = -mean(surrogate)
+  value_loss = 0.5 * mean((nets.value(params, batch.x) - batch.returns) ** 2)
+  ent = mean(nets.entropy(dist))
   loss = policy_loss + value_coef * value_loss - entropy_coef * ent
   metrics = {
       "ppo/loss": loss,
       "ppo/policy_loss": policy_loss,
       "ppo/value_loss": value_loss,
       "ppo/entropy": ent,
-      "ppo/approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
-      "ppo/clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > clip).astype(jnp.float32)),
+      "ppo/approx_kl": mean((ratio - 1.0) - log_ratio),
+      "ppo/clip_frac": mean((jnp.abs(ratio - 1.0) > clip).astype(jnp.float32)),
   }
   if params.spec.q_head and q_coef > 0:
-    q_loss = 0.5 * jnp.mean((nets.q_value(params, batch.x, batch.actions) - batch.returns) ** 2)
+    q_loss = 0.5 * mean((nets.q_value(params, batch.x, batch.actions) - batch.returns) ** 2)
     loss = loss + q_coef * q_loss
     metrics.update({"ppo/loss": loss, "ppo/q_loss": q_loss})
   return loss, metrics

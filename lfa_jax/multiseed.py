@@ -310,12 +310,12 @@ class _SeedRun:
     return learner_lib.Rollout(
         x=trainer._policy_x(spec, rollout.mu, rollout.zhat), actions=rollout.actions, logp=rollout.logp,
         values=rollout.values, rewards=gae_in.rewards, discounts=gae_in.discounts, last_value=rollout.last_value,
-        noise_std=rollout.noise_std)
+        noise_std=rollout.noise_std, mask=gae_in.mask)
 
   def rep_inputs(self, flat: dict, size: int):
     """One representation update's (replay batch, policy batch), drawn as `Trainer._learn` draws them."""
     t = self.config.train
-    idx = self.rng.choice(size, t.policy_batch, replace=False)
+    idx = trainer.sample_policy_rows(self.rng, flat["pool"], t.policy_batch)
     pb = losses.PolicyObsBatch(*(flat[k][idx] for k in ("obs", "zhat", "actions", "logp", "adv", "ret", "noise")))
     return self.replay_batch(), pb
 
@@ -561,7 +561,8 @@ class MultiSeedTrainer:
       adv, ret = np.asarray(adv), np.asarray(ret)
       flat = lambda a: np.asarray(a).reshape(size, *np.shape(a)[2:])
       flats = [{"obs": flat(r.obs), "zhat": flat(r.zhat), "actions": flat(r.actions), "logp": flat(r.logp),
-                "adv": flat(adv[i]), "ret": flat(ret[i]), "noise": flat(r.noise_std)} for i, r in enumerate(rollouts)]
+                "adv": flat(adv[i]), "ret": flat(ret[i]), "noise": flat(r.noise_std),
+                "pool": trainer.policy_sample_pool(r.crashed)} for i, r in enumerate(rollouts)]
       for _ in range(n_rep):
         batches, pbs = zip(*(run.rep_inputs(f, size) for run, f in zip(self.runs, flats)))
         self.states, rep_metrics = self.learner.representation_update(self.states, np_stack(batches), np_stack(pbs))

@@ -143,6 +143,19 @@ def _policy_x(spec: nets.NetSpec, mu: np.ndarray, zhat: np.ndarray) -> np.ndarra
   return np.concatenate([mu, zhat], axis=-1) if spec.use_predictor else mu
 
 
+def policy_sample_pool(crashed: np.ndarray):
+  """What the policy term's rollout samples are drawn from: the flat indices of the steps not lost to a
+  crash, or their number when there is no crash (so the draws are those of a crash-free run)."""
+  crashed = np.asarray(crashed, bool).reshape(-1)
+  return np.flatnonzero(~crashed) if crashed.any() else crashed.size
+
+
+def sample_policy_rows(rng: np.random.Generator, pool, k: int) -> np.ndarray:
+  """k distinct rows of `pool` (`policy_sample_pool`), with replacement only if it has fewer than k."""
+  n = pool if isinstance(pool, int) else len(pool)
+  return rng.choice(pool, k, replace=n < k)
+
+
 def _rep_batch(pairs) -> losses.RepBatch:
   obs, actions, next_obs = pairs
   return losses.RepBatch(obs, actions, next_obs, np.ones(obs.shape[0], np.float32))
@@ -375,7 +388,7 @@ class Trainer:
     ro = learner_lib.Rollout(
         x=_policy_x(self.spec, rollout.mu, rollout.zhat), actions=rollout.actions, logp=rollout.logp,
         values=rollout.values, rewards=gae_in.rewards, discounts=gae_in.discounts, last_value=rollout.last_value,
-        noise_std=rollout.noise_std)
+        noise_std=rollout.noise_std, mask=gae_in.mask)
     tick = time.perf_counter()
     self.state, ppo_metrics, (adv, ret) = self.learner.ppo_update(self.state, ro)
     jax.block_until_ready(ppo_metrics)
@@ -389,8 +402,9 @@ class Trainer:
       flat = lambda a: np.asarray(a).reshape(size, *np.shape(a)[2:])
       obs, zhat, actions, logp = flat(rollout.obs), flat(rollout.zhat), flat(rollout.actions), flat(rollout.logp)
       adv, ret, noise = flat(adv), flat(ret), flat(rollout.noise_std)
+      pool = policy_sample_pool(rollout.crashed)
       for _ in range(n_rep):
-        idx = self.rng.choice(size, cfg.train.policy_batch, replace=False)
+        idx = sample_policy_rows(self.rng, pool, cfg.train.policy_batch)
         pb = losses.PolicyObsBatch(obs[idx], zhat[idx], actions[idx], logp[idx], adv[idx], ret[idx], noise[idx])
         self.state, rep_metrics = self.learner.representation_update(self.state, self._replay_batch(), pb)
       jax.block_until_ready(rep_metrics)

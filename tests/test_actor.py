@@ -389,3 +389,81 @@ def test_make_env_toy_if_available():
   with Actor(fns, ACT_FN, rollout_len=2, num_workers=0, latent_dim=D) as actor:
     rr = actor.collect_random(8)
   assert rr.obs.dtype == np.uint8 and rr.obs.shape[:2] == (4, 2)
+
+
+# ----------------------------------------------------------------------------- crashed steps
+
+
+def _scripted_rollout(crashed_at=2, gamma=0.9):
+  """One env, 5 steps, V(obs_t) = t + 1, reward 1 a step; the transition of step `crashed_at` was lost."""
+  T, N = 5, 1
+  z = lambda dtype=np.float32: np.zeros((T, N), dtype)
+  crashed = z(bool)
+  crashed[crashed_at] = True
+  values = np.arange(1, T + 1, dtype=np.float32)[:, None]
+  rewards = np.ones((T, N), np.float32)
+  rewards[crashed] = 0.0  # as the actor labels a lost step
+  final_values = np.where(crashed, values, 0.0).astype(np.float32)
+  is_first = z(bool)
+  is_first[0] = True
+  is_first[crashed_at + 1] = True
+  return Rollout(obs=np.zeros((T, N, 2, 2, 1), np.uint8), actions=np.zeros((T, N), np.int32), rewards=rewards,
+                 terminated=z(bool), truncated=crashed.copy(), is_first=is_first, crashed=crashed, logp=z(),
+                 values=values, mu=np.zeros((T, N, D), np.float32), zhat=np.zeros((T, N, D), np.float32),
+                 final_values=final_values, last_value=np.full((N,), 6.0, np.float32),
+                 last_obs=np.zeros((N, 2, 2, 1), np.uint8), start_prev_mu=np.zeros((N, D), np.float32),
+                 start_prev_action=np.zeros((N,), np.int32), episode_return=z(), episode_length=z(np.int32),
+                 timing=None, env_actions=np.zeros((T, N), np.int32), noise_std=z())
+
+
+def test_a_crashed_step_has_no_advantage_and_is_masked_out():
+  gamma = 0.9
+  r = _scripted_rollout(crashed_at=2, gamma=gamma)
+  g = rollout_targets(r, gamma)
+  np.testing.assert_array_equal(g.mask[:, 0], [1, 1, 0, 1, 1])
+  adv = gae_python(g.rewards[:, 0], g.discounts[:, 0], g.values[:, 0], lam=1.0)
+  returns = adv + r.values[:, 0]
+  assert adv[2] == 0  # no (gamma - 1) V target for a transition that never happened
+  # Step 1 bootstraps from the last good observation obs[2]; step 0 chains through step 1.
+  np.testing.assert_allclose(returns[1], 1.0 + gamma * 3.0, rtol=1e-6)
+  np.testing.assert_allclose(returns[0], 1.0 + gamma * (1.0 + gamma * 3.0), rtol=1e-6)
+  np.testing.assert_allclose(returns[3], 1.0 + gamma * (1.0 + gamma * 6.0), rtol=1e-6)  # the fresh episode
+
+
+def test_ppo_leaves_masked_samples_out_of_every_term(small_params, batches, action_specs):
+  from lfa_jax import losses
+  spec = action_specs["discrete"]
+  params = small_params["discrete"]
+  m = 8
+  x = batches.normal(m, 16)
+  base = losses.PPOBatch(x, batches.actions(spec, (m,)), batches.normal(m, offset=-1.0), batches.normal(m),
+                         batches.normal(m))
+  mask = np.ones(m, np.float32)
+  mask[3] = 0.0
+  garbled = jax.tree_util.tree_map(lambda a: np.array(a, copy=True), base)
+  garbled.x[3] += 100.0
+  garbled.advantages[3], garbled.returns[3], garbled.logp[3] = 1e3, -1e3, 5.0
+  kept = jax.tree_util.tree_map(lambda a: np.delete(a, 3, axis=0), base)
+  loss = lambda b: losses.ppo_loss(params, b, 0.2, 0.5, 0.01, True, 0.5)
+  want, want_m = loss(kept)
+  for b in (base, garbled):
+    got, got_m = loss(b._replace(mask=mask))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    for k in want_m:
+      np.testing.assert_allclose(got_m[k], want_m[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+
+def test_ppo_update_ignores_what_a_masked_step_holds(learners, fresh_state, batches, host_copy):
+  from lfa_jax import networks as nets
+  learner = learners["discrete"]
+  ro = batches.rollout(nets.ActionSpec("discrete", 3))
+  mask = np.ones_like(ro.rewards)
+  mask[3, 1] = 0.0
+  outs = []
+  for garbage in (0.0, 50.0):
+    x = np.array(ro.x, copy=True)
+    x[3, 1] += garbage  # its policy input: only the loss reads it
+    state, _, _ = learner.ppo_update(fresh_state("discrete"), ro._replace(x=x, mask=mask))
+    outs.append(host_copy(state.params.actor))
+  for a, b in zip(jax.tree_util.tree_leaves(outs[0]), jax.tree_util.tree_leaves(outs[1])):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -568,3 +568,27 @@ def test_a_lockstep_update_matches_per_seed_updates():
       np.testing.assert_allclose(metrics_["sac/critic_loss"][i], want[i][1]["sac/critic_loss"], rtol=1e-4)
   with pytest.raises(ValueError, match="seed_axis"):
     sac_stack.make_update(c, "pmap")
+
+
+def test_ppo_stack_masks_a_crashed_step_out_of_its_update(tmp_path):
+  """A step lost to an env crash gets advantage 0 (reward = its own value, discount 0) and mask 0."""
+  c = _tiny("smoke_ppo_stack", **{"train.rollout_len": 8})
+  tr = ppo_stack.Trainer(c, str(tmp_path / "run"), progress=False)
+  step, calls = tr.vec.step, [0]
+
+  def crashing(actions):
+    res = step(actions)
+    calls[0] += 1
+    if calls[0] == 3:  # step t = 2 of env 0 is lost, as VectorEnv reports a dead worker
+      crashed = res.crashed.copy()
+      crashed[0] = True
+      res = res._replace(crashed=crashed, reward=np.where(crashed, 0.0, res.reward),
+                         terminated=res.terminated & ~crashed, truncated=res.truncated & ~crashed)
+    return res
+  tr.vec.step = crashing
+  try:
+    ro = tr.collect()
+  finally:
+    tr.close()
+  assert ro.mask[2, 0] == 0 and ro.mask.sum() == ro.mask.size - 1
+  assert ro.discounts[2, 0] == 0 and ro.rewards[2, 0] == ro.values[2, 0]

@@ -51,7 +51,9 @@ class StackRollout(NamedTuple):
 
   rewards include the bootstrap gamma * V(final stack) at truncations (already scaled);
   discounts are gamma * (1 - done). noise_std [T, N]: the exploration noise std of each
-  action (see `losses.PPOBatch`); None: no noise.
+  action (see `losses.PPOBatch`); None: no noise. mask [T, N]: 0 at steps lost to an env
+  crash (their reward is their own value, so their advantage is 0 and the step before
+  bootstraps from it), left out of the loss; None: all count.
   """
   obs: jax.Array
   actions: jax.Array
@@ -61,6 +63,7 @@ class StackRollout(NamedTuple):
   discounts: jax.Array
   last_value: jax.Array
   noise_std: Any = None
+  mask: Any = None
 
 
 class ActOut(NamedTuple):
@@ -124,14 +127,15 @@ class StackPPOBatch(NamedTuple):
   advantages: jax.Array
   returns: jax.Array
   noise_std: Any = None
+  mask: Any = None
 
 
 def stack_ppo_loss(params: nets.Params, batch: StackPPOBatch, loss_cfg: Mapping[str, Any]):
   """losses.ppo_loss with the policy input computed from the stacks by the (trained) encoder."""
   x = features(params, batch.obs)
   return losses.ppo_loss_from_config(
-      params, losses.PPOBatch(x, batch.actions, batch.logp, batch.advantages, batch.returns, batch.noise_std),
-      loss_cfg)
+      params, losses.PPOBatch(x, batch.actions, batch.logp, batch.advantages, batch.returns, batch.noise_std,
+                              batch.mask), loss_cfg)
 
 
 def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
@@ -146,7 +150,7 @@ def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, d
     raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
   flat = jax.tree_util.tree_map(lambda a: a.reshape(size, *a.shape[2:]),
                                 StackPPOBatch(rollout.obs, rollout.actions, rollout.logp, advantages, returns,
-                                              rollout.noise_std))
+                                              rollout.noise_std, rollout.mask))
 
   def minibatch_step(carry, idx):
     params, opt_state, bad = carry
@@ -235,6 +239,7 @@ class Trainer(common.StackTrainer):
     spec = self.action_spec
     actions = np.zeros((t_len, n) if spec.discrete else (t_len, n, spec.size), np.int32 if spec.discrete else np.float32)
     logp, values, rewards, discounts = (np.zeros((t_len, n), np.float32) for _ in range(4))
+    mask = np.ones((t_len, n), np.float32)
     for t in range(t_len):
       key, k_act = jax.random.split(key)
       out = act(params, self.stacks, noise, k_act)
@@ -245,14 +250,16 @@ class Trainer(common.StackTrainer):
       r = res.reward * scale
       if cut.any():  # bootstrap a truncation from the value of its true final stack
         r = r + gamma * np.asarray(act(params, final, noise, k_act).value) * cut
-      # A crash is a cut at the last good stack: bootstrap from its own value.
-      r = np.where(res.crashed, gamma * values[t], r)
+      # A crash loses the step's transition: advantage 0 (the step before bootstraps from this
+      # stack's value) and out of the loss. A truncation here would add (gamma - 1) V.
+      r = np.where(res.crashed, values[t], r)
+      mask[t] = ~res.crashed
       rewards[t] = r
       discounts[t] = gamma * (1.0 - (res.terminated | res.truncated | res.crashed))
     key, k_last = jax.random.split(key)
     last_value = np.asarray(act(params, self.stacks, noise, k_last).value)
     noise_std = np.full((t_len, n), 0.0 if spec.discrete else noise, np.float32)
-    return StackRollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std)
+    return StackRollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
 
   def iteration(self):
     tick = time.perf_counter()
