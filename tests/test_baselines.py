@@ -592,3 +592,11 @@ def test_ppo_stack_masks_a_crashed_step_out_of_its_update(tmp_path):
     tr.close()
   assert ro.mask[2, 0] == 0 and ro.mask.sum() == ro.mask.size - 1
   assert ro.discounts[2, 0] == 0 and ro.rewards[2, 0] == ro.values[2, 0]
+
+
+def test_a_failed_baseline_start_leaves_the_workdir_untouched(tmp_path):
+  c = _tiny("smoke_ppo_stack")
+  c.env_name = "no_such_env"
+  with pytest.raises(ValueError, match="unknown environment"):
+    ppo_stack.Trainer(c, str(tmp_path / "run"), progress=False)
+  assert not (tmp_path / "run").exists()

@@ -192,3 +192,50 @@ def test_rnn_pred_seed_inside_a_multiseed_run_equals_it_alone(tmp_path):
   got_m = _untimed(metrics.read_metrics(tmp_path / "multi" / f"seed_{SEEDS[ALONE]}"))
   want_m = _untimed(metrics.read_metrics(tmp_path / "alone"))
   assert [sorted(r) for r in got_m] == [sorted(r) for r in want_m]
+
+
+class _NoBar:
+  def update(self, n):
+    pass
+
+  def set_postfix_str(self, s):
+    pass
+
+
+def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
+  """A crash in the lockstep pre-training (no stop checkpoint, as kill -9) resumes from the last
+  log.pretrain_checkpoint_every checkpoint; every seed ends Stage 1 as in an uninterrupted run."""
+  c = _tiny(seed=SEEDS[0])
+  c.train.pretrain_epochs = 2
+  c.log.pretrain_checkpoint_every = 4
+
+  def stage1(wd, crash_after=None):
+    tr = multiseed.MultiSeedTrainer(c, SEEDS, str(wd), progress=False, seed_exec="loop")
+    if crash_after is not None:
+      step, calls = tr.learner.pretrain_step, [0]
+
+      def crashing(*args):
+        calls[0] += 1
+        if calls[0] > crash_after:
+          raise RuntimeError("simulated crash")
+        return step(*args)
+      tr.learner.pretrain_step = crashing
+    try:
+      tr._stage1(trainer._StopFlag(), _NoBar())
+      return tr.host, jax.device_get(tr.states)
+    finally:
+      tr._close_runs()
+      tr.checkpointer.close()
+
+  host, ref = stage1(tmp_path / "ref")
+  assert host["stage"] == "joint" and host["pretrain_updates"] > 6
+  with pytest.raises(RuntimeError, match="simulated crash"):
+    stage1(tmp_path / "run", crash_after=6)  # in epoch 1, after the checkpoint at update 4
+  host2, got = stage1(tmp_path / "run")
+  assert host2["pretrain_updates"] == host["pretrain_updates"]
+  for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  for s in SEEDS:
+    want = _untimed(metrics.read_metrics(tmp_path / "ref" / f"seed_{s}"))
+    assert _untimed(metrics.read_metrics(tmp_path / "run" / f"seed_{s}")) == want
+    assert [r["pretrain/epoch"] for r in want if "pretrain/epoch" in r] == [1, 2]
