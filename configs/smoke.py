@@ -26,6 +26,7 @@ def get_config():
   c.train.env_workers = 0
   c.eval.every = 8_192
   c.eval.episodes = 8
+  c.eval.health_frames = 256
   c.log.checkpoint_every = 8_192
   c.log.tensorboard = False
   c.log.save_replay = True

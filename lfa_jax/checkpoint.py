@@ -179,7 +179,13 @@ def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
     for k, v in saved.items():
       out[k] = merged(default[k], v) if isinstance(v, dict) and isinstance(default.get(k), dict) else v
     return out
-  return ml_collections.ConfigDict(to_tuples(merged(config_lib.default_config().to_dict(), load_config_dict(workdir))))
+  saved = load_config_dict(workdir)
+  config = merged(config_lib.default_config().to_dict(), saved)
+  for key, value in config_lib.LEGACY_VALUES.items():
+    group, field = key.split(".")
+    if field not in saved.get(group, {}):
+      config[group][field] = value
+  return ml_collections.ConfigDict(to_tuples(config))
 
 
 def _leaves(tree) -> list:

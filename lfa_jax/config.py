@@ -16,6 +16,10 @@ from lfa_jax import layers
 VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
 SEED_EXECS = ("auto", "vmap", "map", "loop")
 ALGOS = ("lfa", "ppo_stack", "sac_stack")
+INPUT_NORMS = ("none", "frame")
+# Fields whose default changed after workdirs were written, with the value that a saved
+# config without the field ran with (used when an older workdir is loaded).
+LEGACY_VALUES = {"net.input_norm": "none"}
 BASELINES = ALGOS[1:]
 
 
@@ -62,12 +66,20 @@ def default_config() -> ml_collections.ConfigDict:
   c.net.init_log_std = -0.5
   # Initial Gaussian policy mean per action dimension, before clipping (() = zeros; CarRacing: gas on, brake off).
   c.net.init_action_mean = ()
+  # Encoder input scaling: 'none' (pixels / 255, the paper's) or 'frame' (each frame's channels standardised
+  # to mean 0, std 1). 'frame': raw ViZDoom frames are dim and flat, and half the encoder's units never fired.
+  c.net.input_norm = "frame"
 
   c.loss = ml_collections.ConfigDict()
-  # Reconstruction likelihood on [0,1] pixels: 'bce' (Bernoulli) or 'mse' (Gaussian, unit variance up to scale).
-  c.loss.recon = "bce"
+  # Reconstruction likelihood on [0,1] pixels: 'bce' (Bernoulli, the paper's), 'mse' (unit-variance Gaussian up
+  # to scale) or 'gaussian' (std loss.recon_sigma). 'gaussian': under 'bce' the VAE collapsed to the mean frame.
+  c.loss.recon = "gaussian"
+  # Std of the 'gaussian' reconstruction likelihood, in [0, 1] pixel units.
+  c.loss.recon_sigma = 0.1
   # Weight of the closed-form KL to N(0, I).
   c.loss.beta = 0.5
+  # Free nats per latent dimension: the loss charges each dimension's batch-mean KL at least this (0: plain KL).
+  c.loss.free_bits = 0.0
   # Weight of the latent prediction MSE in the representation loss.
   c.loss.pred_coef = 1.0
   # Weight of the PPO loss recomputed through the encoder in the representation loss.
@@ -160,6 +172,8 @@ def default_config() -> ml_collections.ConfigDict:
   c.eval.episodes = 10
   # Added to the seed for evaluation environments, so they never repeat training ones.
   c.eval.seed_offset = 1_000_003
+  # Held-out random-policy frames for the representation-health metrics (rep/*) at each evaluation; 0: off.
+  c.eval.health_frames = 1024
 
   c.log = ml_collections.ConfigDict()
   # Environment steps between checkpoints.
@@ -325,8 +339,14 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
   if seed_exec not in SEED_EXECS:
     raise ValueError(f"train.seed_exec must be one of {SEED_EXECS}, got {seed_exec!r}")
   loss = config.get("loss", {})
-  if loss.get("recon", "bce") not in ("bce", "mse"):
-    raise ValueError(f"loss.recon must be 'bce' or 'mse', got {loss['recon']!r}")
+  if loss.get("recon", "bce") not in ("bce", "mse", "gaussian"):
+    raise ValueError(f"loss.recon must be 'bce', 'mse' or 'gaussian', got {loss['recon']!r}")
+  if not loss.get("recon_sigma", 0.1) > 0:
+    raise ValueError(f"loss.recon_sigma must be > 0 (a std in [0, 1] pixel units, e.g. 0.1), got {loss['recon_sigma']!r}")
+  if not loss.get("free_bits", 0.0) >= 0:
+    raise ValueError(f"loss.free_bits must be >= 0 nats per dimension, got {loss['free_bits']!r}")
+  if net.get("input_norm", "none") not in INPUT_NORMS:
+    raise ValueError(f"net.input_norm must be one of {INPUT_NORMS}, got {net['input_norm']!r}")
   return config
 
 
@@ -360,10 +380,12 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   (100 epochs over the random data) would take many hours.
 
   * train.total_steps 1M -> 200k: the budget that fits one long background run.
-  * train.pretrain_steps 50k -> 10k and train.pretrain_epochs 100 -> 3: Stage 1 takes
-    minutes instead of about 5.5 hours (100 epochs x 195 batches x ~1 s).
-  * train.rep_every 100 -> 400: a quarter of the representation updates (500 over the
-    run instead of 2,000); at 100 they would be ~85% of the wall clock.
+  * train.pretrain_steps 50k -> 10k and train.pretrain_epochs 100 -> 15: Stage 1 is 585
+    updates, about 10 minutes at ~1 s an update, instead of about 5.5 hours (100 epochs x
+    195 batches). At the 3 epochs used before (117 updates) the VAE had barely left the
+    mean frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300: bin/rep_levers.py).
+  * train.rep_every 100 -> 200: half the representation updates (1,000 over the run
+    instead of 2,000), so Stage 2 fits a background run of about an hour.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
   * net.compute_dtype float32 -> 'auto' (params, optimiser state and losses stay float32):
     bfloat16 where the CPU computes it natively (AMX-BF16 / AVX512-BF16) or on a GPU,
@@ -378,8 +400,8 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """
   c.train.total_steps = 200_000
   c.train.pretrain_steps = 10_000
-  c.train.pretrain_epochs = 3
-  c.train.rep_every = 400
+  c.train.pretrain_epochs = 15
+  c.train.rep_every = 200
   c.train.policy_batch = 128
   c.net.compute_dtype = "auto"
   # Read by the sac_stack baseline only (`baseline_config`), so its cpu configs follow from LFA's.

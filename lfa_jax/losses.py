@@ -3,7 +3,12 @@
 Reconstruction likelihoods on [0, 1] pixels (`recon`):
   'bce': Bernoulli NLL, summed over pixels (the decoder emits logits).
   'mse': Gaussian NLL with unit variance up to a constant: 0.5 * squared error, summed over pixels.
-Both are averaged over the batch; the KL is the per-example closed form to N(0, I), also averaged.
+  'gaussian': Gaussian NLL with mean sigmoid(logits) and a fixed std `sigma`, summed over pixels:
+    0.5 * ((x - mean) / sigma)^2 + log(sigma) + 0.5 * log(2 pi) per pixel.
+All are averaged over the batch; the KL is the per-example closed form to N(0, I), also averaged.
+With `free_bits` > 0 the KL term charges each latent dimension at least `free_bits` nats
+(its batch-mean KL clipped from below), so the optimiser gains nothing by pushing a
+dimension's information under that floor.
 """
 
 from __future__ import annotations
@@ -13,8 +18,11 @@ from typing import Any, Mapping, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from lfa_jax import networks as nets
+
+_LOG_2PI = float(np.log(2 * np.pi))
 
 
 # ----------------------------------------------------------------------------- VAE
@@ -26,30 +34,67 @@ def gaussian_kl(mu: jax.Array, logvar: jax.Array) -> jax.Array:
   return 0.5 * jnp.sum(jnp.exp(logvar) + mu ** 2 - 1.0 - logvar, axis=-1)
 
 
-def reconstruction_nll(logits: jax.Array, target: jax.Array, kind: str) -> jax.Array:
-  """Per-example NLL: logits and target [B, H, W, C], target in [0, 1] -> [B]."""
+RECONS = ("bce", "mse", "gaussian")
+
+
+def gaussian_kl_per_dim(mu: jax.Array, logvar: jax.Array) -> jax.Array:
+  """KL(N(mu, exp(logvar)) || N(0, 1)) per example and dimension: [B, D] -> [B, D]."""
+  chex.assert_equal_shape([mu, logvar])
+  return 0.5 * (jnp.exp(logvar) + mu ** 2 - 1.0 - logvar)
+
+
+def gaussian_kl(mu: jax.Array, logvar: jax.Array) -> jax.Array:
+  """KL(N(mu, exp(logvar)) || N(0, I)) per example: [B, D] -> [B]."""
+  return jnp.sum(gaussian_kl_per_dim(mu, logvar), axis=-1)
+
+
+def pixel_nll(logits: jax.Array, target: jax.Array, kind: str, sigma: float = 0.1) -> jax.Array:
+  """Elementwise NLL of `target` in [0, 1] under the decoder's `logits`, same shape as both."""
   chex.assert_equal_shape([logits, target])
   if kind == "bce":
-    nll = jnp.maximum(logits, 0) - logits * target + jnp.log1p(jnp.exp(-jnp.abs(logits)))
-  elif kind == "mse":
-    nll = 0.5 * (jax.nn.sigmoid(logits) - target) ** 2
-  else:
-    raise ValueError(f"unknown reconstruction loss {kind!r}; expected 'bce' or 'mse'")
+    return jnp.maximum(logits, 0) - logits * target + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+  if kind == "mse":
+    return 0.5 * (jax.nn.sigmoid(logits) - target) ** 2
+  if kind == "gaussian":
+    return 0.5 * ((jax.nn.sigmoid(logits) - target) / sigma) ** 2 + jnp.log(sigma) + 0.5 * _LOG_2PI
+  raise ValueError(f"unknown reconstruction loss {kind!r}; expected one of {RECONS}")
+
+
+def reconstruction_nll(logits: jax.Array, target: jax.Array, kind: str, sigma: float = 0.1) -> jax.Array:
+  """Per-example NLL: logits and target [B, H, W, C], target in [0, 1] -> [B]."""
+  nll = pixel_nll(logits, target, kind, sigma)
   return jnp.sum(nll.reshape(nll.shape[0], -1), axis=-1)
 
 
-def vae_loss(params: nets.Params, obs: jax.Array, key: jax.Array, beta: float, recon: str):
+def kl_cost(kl_per_dim: jax.Array, free_bits: float) -> jax.Array:
+  """The KL the loss charges, [B, D] -> []: the batch mean, each dimension's at least `free_bits` nats."""
+  chex.assert_rank(kl_per_dim, 2)
+  per_dim = jnp.mean(kl_per_dim, axis=0)
+  if free_bits > 0:
+    per_dim = jnp.maximum(per_dim, free_bits)
+  return jnp.sum(per_dim)
+
+
+def vae_loss(params: nets.Params, obs: jax.Array, key: jax.Array, beta: float, recon: str,
+             sigma: float = 0.1, free_bits: float = 0.0):
   """Reconstruction NLL + beta * KL of a batch of observations [B, H, W, C].
 
   Returns (loss, (metrics, mu)); mu [B, D] is the posterior mean, reused by the prediction loss.
+  `vae/kl` logs the true KL; the loss charges `kl_cost` (the same without free bits).
   """
   target = nets.preprocess(obs, params.spec)
   mu, logvar = nets.encode(params, obs)
   z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(key, mu.shape)
-  nll = reconstruction_nll(nets.decode_logits(params, z), target, recon)
-  kl = gaussian_kl(mu, logvar)
-  loss = jnp.mean(nll) + beta * jnp.mean(kl)
+  nll = reconstruction_nll(nets.decode_logits(params, z), target, recon, sigma)
+  kl_dims = gaussian_kl_per_dim(mu, logvar)
+  kl = jnp.sum(kl_dims, axis=-1)
+  loss = jnp.mean(nll) + beta * kl_cost(kl_dims, free_bits)
   return loss, ({"vae/loss": loss, "vae/recon_nll": jnp.mean(nll), "vae/kl": jnp.mean(kl)}, mu)
+
+
+def vae_loss_from_config(params: nets.Params, obs: jax.Array, key: jax.Array, loss_cfg: Mapping[str, Any]):
+  return vae_loss(params, obs, key, loss_cfg["beta"], loss_cfg["recon"], loss_cfg.get("recon_sigma", 0.1),
+                  loss_cfg.get("free_bits", 0.0))
 
 
 # ----------------------------------------------------------------------------- prediction
@@ -241,13 +286,13 @@ def representation_loss(params: nets.Params, batch: RepBatch | SeqRepBatch, poli
   """
   if params.spec.recurrent:
     frames = batch.obs.reshape(-1, *batch.obs.shape[2:])
-    vae, (metrics, mu) = vae_loss(params, frames, key, loss_cfg["beta"], loss_cfg["recon"])
+    vae, (metrics, mu) = vae_loss_from_config(params, frames, key, loss_cfg)
     pred, pred_metrics = sequence_prediction_loss(params, mu.reshape(*batch.obs.shape[:2], -1), batch.actions,
                                                   batch.mask, loss_cfg["stop_grad_target"])
     total = vae + loss_cfg["pred_coef"] * pred
     metrics = dict(metrics, **pred_metrics)
   else:
-    vae, (metrics, mu_t) = vae_loss(params, batch.obs, key, loss_cfg["beta"], loss_cfg["recon"])
+    vae, (metrics, mu_t) = vae_loss_from_config(params, batch.obs, key, loss_cfg)
     total = vae
     metrics = dict(metrics)
   if params.spec.use_predictor and not params.spec.recurrent:

@@ -58,6 +58,7 @@ from lfa_jax import actor as actor_lib
 from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax import evaluation
+from lfa_jax import health as health_lib
 from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
@@ -276,6 +277,8 @@ class _SeedRun:
         env_fns, act, t.rollout_len, num_workers=t.env_workers, seed=self.seed,
         mode=t.actor_mode, latent_dim=config.net.latent_dim, carry_dim=nets.carry_dim(config))
     self.eval_env_fn = env_fn
+    self.health = health_lib.Monitor(config, env_fn)
+    self.policy_batch = None  # the last representation update's policy-term samples, for rep/grad_norm/*
     self.replay = ReplayBuffer(t.replay_capacity)
     self.rng = np.random.default_rng(self.seed + 7919)
     self.host = {"episodes": 0, "best_eval": None, "last_eval": None, "rng": None,
@@ -317,7 +320,15 @@ class _SeedRun:
     t = self.config.train
     idx = trainer.sample_policy_rows(self.rng, flat["pool"], t.policy_batch)
     pb = losses.PolicyObsBatch(*(flat[k][idx] for k in ("obs", "zhat", "actions", "logp", "adv", "ret", "noise")))
+    self.policy_batch = pb
     return self.replay_batch(), pb
+
+  def log_health(self, step: int, params: nets.Params) -> None:
+    """Books this seed's representation-health figures (`rep/*`), as `Trainer.log_health` does."""
+    self.health.record(self.metrics, step, params, self.health_batch, self.policy_batch)
+
+  def health_batch(self, rng: np.random.Generator):
+    return self.replay_batch(rng) if self.replay.num_valid_pairs else None
 
   def close(self) -> None:
     try:
@@ -453,6 +464,7 @@ class MultiSeedTrainer:
       returns = evaluation.evaluate(params, run.eval_env_fn, trainer.eval_env_seeds(run.config),
                                     self.act_deterministic)
       means.append(evaluation.record(run.host, run.metrics, self.env_steps, returns, self.wall_s()))
+      run.log_health(self.env_steps, params)
     self.host["last_eval_step"] = self.env_steps
     return means
 
@@ -541,6 +553,8 @@ class MultiSeedTrainer:
       bar.set_postfix_str(f"pretrain epoch {self.host['pretrain_epoch']}/{t.pretrain_epochs}")
     if not stop.set:
       self.host["stage"] = trainer.STAGE_JOINT
+      for run, params in zip(self.runs, self.per_seed_params()):
+        run.log_health(self.env_steps, params)  # the representation as Stage 1 leaves it
       self.save()
 
   # -- stage 2 ------------------------------------------------------------------------

@@ -85,6 +85,7 @@ class NetSpec:
   recurrent: bool = False  # rnn_pred: the predictor is an LSTM stack
   lstm_hidden: int = 256
   lstm_layers: int = LSTM_LAYERS
+  input_norm: str = "none"  # 'frame': the encoder sees each frame standardised per channel
 
   @property
   def dtype(self):
@@ -259,6 +260,7 @@ def make_spec(obs_shape: Sequence[int], action_spec: ActionSpec | gym.Space, con
       init_action_mean=init_action_mean(net, action_spec),
       recurrent=config["variant"] == "rnn_pred",
       lstm_hidden=int(net["lstm_hidden"]),
+      input_norm=net.get("input_norm", "none"),
   )
 
 
@@ -317,10 +319,31 @@ def preprocess(obs: jax.Array, spec: NetSpec) -> jax.Array:
   return obs.astype(jnp.float32)
 
 
+# Floor of a frame's std in `standardize_frames`, in [0, 1] pixel units: a flat frame stays near 0.
+FRAME_STD_FLOOR = 0.01
+
+
+def standardize_frames(x: jax.Array) -> jax.Array:
+  """[B, H, W, C] in [0, 1] -> each frame's channels shifted to mean 0 and scaled to std 1.
+
+  Raw frames are dim and low in contrast (a Take Cover frame: mean 0.31, std 0.05), which
+  leaves a ReLU encoder with many units that never fire; standardised, they spread around 0.
+  """
+  mean = jnp.mean(x, axis=(1, 2), keepdims=True)
+  std = jnp.std(x, axis=(1, 2), keepdims=True)
+  return (x - mean) / jnp.maximum(std, FRAME_STD_FLOOR)
+
+
+def encoder_input(obs: jax.Array, spec: NetSpec) -> jax.Array:
+  """What the encoder's first conv reads: `preprocess`, then the spec's input normalisation."""
+  x = preprocess(obs, spec)
+  return standardize_frames(x) if spec.input_norm == "frame" else x
+
+
 def encode(params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
   """[B, H, W, C] -> (mu [B, D], logvar [B, D])."""
   spec = params.spec
-  return _modules(spec)["encoder"].apply({"params": params.encoder}, preprocess(obs, spec))
+  return _modules(spec)["encoder"].apply({"params": params.encoder}, encoder_input(obs, spec))
 
 
 def decode_logits(params: Params, z: jax.Array) -> jax.Array:

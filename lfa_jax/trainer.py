@@ -42,6 +42,7 @@ from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
 from lfa_jax import evaluation
+from lfa_jax import health as health_lib
 from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
@@ -274,6 +275,8 @@ class Trainer:
         self.workdir, config.log.tensorboard, resume_step=None if resume is None else self.env_steps,
         resume_records=None if resume is None else self.host.get("metrics_records"))
     self.eval_env_fn = env_fn
+    self.health = health_lib.Monitor(config, env_fn)
+    self._policy_batch = None  # the last representation update's policy-term samples, for rep/grad_norm/*
     self.resumed_from = resume
     self._last_ckpt_step = self.host["env_steps"]
     self._start = time.perf_counter()
@@ -303,7 +306,16 @@ class Trainer:
     returns = evaluation.evaluate(self.state.params, self.eval_env_fn, eval_env_seeds(self.config),
                                   self.learner.act_deterministic)
     self.host["last_eval_step"] = self.env_steps
-    return evaluation.record(self.host, self.metrics, self.env_steps, returns, self.wall_s())
+    mean = evaluation.record(self.host, self.metrics, self.env_steps, returns, self.wall_s())
+    self.log_health()
+    return mean
+
+  def log_health(self) -> None:
+    """Books the representation-health figures (`rep/*`, lfa_jax.health) of the current params."""
+    self.health.record(self.metrics, self.env_steps, self.state.params, self._health_batch, self._policy_batch)
+
+  def _health_batch(self, rng: np.random.Generator):
+    return self._replay_batch(rng) if self.replay.num_valid_pairs else None
 
   def _log_episodes(self, rollout) -> list:
     episodes = rollout.episodes()
@@ -318,12 +330,13 @@ class Trainer:
 
   # -- replay batches ---------------------------------------------------------------
 
-  def _replay_batch(self) -> losses.RepBatch | losses.SeqRepBatch:
+  def _replay_batch(self, rng: Optional[np.random.Generator] = None) -> losses.RepBatch | losses.SeqRepBatch:
     """One representation batch: pairs, or sequences of train.bptt transitions for rnn_pred."""
     t = self.config.train
+    rng = self.rng if rng is None else rng
     if self.spec.recurrent:
-      return losses.SeqRepBatch(*self.replay.sample_sequences(self.rng, num_sequences(self.config), t.bptt))
-    return _rep_batch(self.replay.sample(self.rng, t.rep_batch))
+      return losses.SeqRepBatch(*self.replay.sample_sequences(rng, num_sequences(self.config), t.bptt))
+    return _rep_batch(self.replay.sample(rng, t.rep_batch))
 
   def _epoch_batches(self):
     """The pre-training batches of one epoch over the replay (pairs, or sequences for rnn_pred)."""
@@ -376,6 +389,7 @@ class Trainer:
       bar.set_postfix_str(f"pretrain epoch {self.host['pretrain_epoch']}/{t.pretrain_epochs}")
     if not stop.set:
       self.host["stage"] = STAGE_JOINT
+      self.log_health()  # the representation as Stage 1 leaves it
       self.save()
 
   # -- stage 2 ----------------------------------------------------------------------
@@ -407,6 +421,7 @@ class Trainer:
         idx = sample_policy_rows(self.rng, pool, cfg.train.policy_batch)
         pb = losses.PolicyObsBatch(obs[idx], zhat[idx], actions[idx], logp[idx], adv[idx], ret[idx], noise[idx])
         self.state, rep_metrics = self.learner.representation_update(self.state, self._replay_batch(), pb)
+        self._policy_batch = pb
       jax.block_until_ready(rep_metrics)
     rep_s = time.perf_counter() - tick
     out = {k: float(v) for k, v in {**ppo_metrics, **rep_metrics}.items()}

@@ -112,7 +112,10 @@ def _check_workdir(wd, state):
   summary = json.loads((wd / multiseed.SUMMARY_FILE).read_text())
   assert summary["env_steps"] == 1536 and summary["wall_s"] > 0
   assert set(summary["last_eval"]) == {str(s) for s in SEEDS}
-  agent = multiseed.load_seed_agent(wd, ALONE)
+  checkpointer = ckpt_lib.Checkpointer(wd, create=False)
+  latest = checkpointer.latest_step()
+  checkpointer.close()
+  agent = multiseed.load_seed_agent(wd, ALONE, step=latest)  # the final state (the best may be earlier)
   assert agent.config.seed == SEEDS[ALONE]
   for a, b in zip(jax.tree_util.tree_leaves(agent.params), jax.tree_util.tree_leaves(state.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
