@@ -27,6 +27,8 @@ _SEEDS = flags.DEFINE_list("seeds", None, "Explicit episode seeds (overrides --e
 _SEED_SET = flags.DEFINE_enum("seed_set", "report", ["report", "select"],
                               "Seeds to evaluate on: 'report' (disjoint from the checkpoint-selection seeds) or "
                               "'select' (those the in-training evaluations, and so the best checkpoint, used).")
+_POLICY = flags.DEFINE_enum("policy", "greedy", ["greedy", "sample"],
+                            "Act on the policy's mode (argmax / mean), or sample it (no exploration noise).")
 _OUT = flags.DEFINE_string("out", None, "Write the returns and summary as JSON here.")
 _VIDEO = flags.DEFINE_string("video", None, "Record episode 0 as an mp4: frame | reconstruction | predicted next frame.")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 100_000, "Step cap per episode.")
@@ -78,6 +80,9 @@ def _evaluate_baseline(algo: str) -> int:
     return 2
   if _VIDEO.value:
     print(f"error: --video shows VAE reconstructions; algo {algo!r} has no VAE", file=sys.stderr)
+    return 2
+  if _POLICY.value != "greedy":
+    print("error: --policy sample is for LFA agents; the baselines evaluate their greedy policy", file=sys.stderr)
     return 2
   seeds = _episode_seeds()
   try:
@@ -137,8 +142,9 @@ def main(argv):
   seeds = _episode_seeds()
   seed_set = "explicit" if seeds else _SEED_SET.value
   seeds = seeds or agent.eval_seeds(_EPISODES.value, seed_set)
-  summary = agent.evaluate(seeds, max_steps=_MAX_STEPS.value, video=_VIDEO.value, seed_set=seed_set)
-  print(f"{agent.config.env_name}: return {summary['mean']:.1f} +- {summary['std']:.1f} "
+  summary = agent.evaluate(seeds, max_steps=_MAX_STEPS.value, video=_VIDEO.value, seed_set=seed_set,
+                           policy=_POLICY.value)
+  print(f"{agent.config.env_name} ({_POLICY.value} policy): return {summary['mean']:.1f} +- {summary['std']:.1f} "
         f"over {len(seeds)} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {agent.source}; "
         f"{_seed_text(summary)})")
   if _OUT.value:

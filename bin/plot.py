@@ -4,6 +4,7 @@
   python bin/plot.py curves runs/seed0 runs/seed42 --out curve.png [--key eval/return_mean]
   python bin/plot.py grid runs/seed0 --out grid.png         # frames | reconstructions | predictions
   python bin/plot.py latents runs/seed0 --out latents.png   # 2-D PCA of latents, coloured by return-to-go
+  python bin/plot.py rep runs/seed0 --out rep.png           # representation health (rep/*) over training
 
 Curves: one line per workdir (thin) and, with several, their mean with a 95% t confidence band
 over workdirs at common steps.
@@ -52,6 +53,36 @@ def curves(workdirs, out, key="eval/return_mean", title=None):
   ax.legend(fontsize=7)
   fig.tight_layout()
   fig.savefig(out, dpi=120)
+  print(f"wrote {out}")
+
+
+REP_KEYS = ("rep/kl_total", "rep/active_units", "rep/gap_closed_mu", "rep/gap_closed_sample", "rep/pred_vs_copy",
+            "rep/grad_share/policy_surrogate")
+
+
+def rep(workdirs, out, title=None):
+  """The representation-health figures (rep/*, lfa_jax/health.py) over training, one panel each."""
+  fig, axes = plt.subplots(2, 3, figsize=(11, 5.6))
+  found = False
+  for ax, key in zip(axes.flat, REP_KEYS):
+    for wd in workdirs:
+      recs = [r for r in metrics_lib.read_metrics(wd) if key in r]
+      if recs:
+        found = True
+        ax.plot([r["step"] for r in recs], [float(r[key]) for r in recs], marker="o", ms=3, lw=1,
+                label=str(wd) if len(workdirs) > 1 else None)
+    ax.set_title(key, fontsize=9)
+    ax.set_xlabel("environment steps", fontsize=8)
+    ax.grid(alpha=0.3)
+    if key == "rep/grad_share/policy_surrogate":
+      ax.set_yscale("log")
+  if not found:
+    raise SystemExit("no workdir has rep/* metrics (they are logged at evaluations when eval.health_frames > 0)")
+  if len(workdirs) > 1:
+    axes.flat[0].legend(fontsize=7)
+  fig.suptitle(title or "representation health on held-out random-policy frames", fontsize=10)
+  fig.tight_layout()
+  fig.savefig(out, dpi=110)
   print(f"wrote {out}")
 
 
@@ -149,7 +180,7 @@ def latents(workdirs, out, seeds=(101, 102, 103, 104), gamma=0.99):
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("kind", choices=["curves", "grid", "latents"])
+  p.add_argument("kind", choices=["curves", "grid", "latents", "rep"])
   p.add_argument("workdirs", nargs="+")
   p.add_argument("--out", required=True)
   p.add_argument("--key", default="eval/return_mean", help="metric for curves")
@@ -157,6 +188,8 @@ def main(argv=None):
   a = p.parse_args(argv)
   if a.kind == "curves":
     curves(a.workdirs, a.out, a.key, a.title)
+  elif a.kind == "rep":
+    rep(a.workdirs, a.out, a.title)
   elif a.kind == "grid":
     grid(a.workdirs[0], a.out)
   else:

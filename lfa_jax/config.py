@@ -69,6 +69,8 @@ def default_config() -> ml_collections.ConfigDict:
   # Encoder input scaling: 'none' (pixels / 255, the paper's) or 'frame' (each frame's channels standardised
   # to mean 0, std 1). 'frame': raw ViZDoom frames are dim and flat, and half the encoder's units never fired.
   c.net.input_norm = "frame"
+  # Feedforward predictor as z_t + MLP(z_t, a_t) (True) or MLP(z_t, a_t) (False, the paper's).
+  c.net.pred_residual = False
 
   c.loss = ml_collections.ConfigDict()
   # Reconstruction likelihood on [0,1] pixels: 'bce' (Bernoulli, the paper's), 'mse' (unit-variance Gaussian up

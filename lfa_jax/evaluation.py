@@ -35,10 +35,12 @@ def env_seeds(config, seed_set: str, episodes: int | None = None) -> list[int]:
 
 
 def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequence[int], act_fn,
-             max_steps: int = 100_000, on_frame: Callable | None = None) -> np.ndarray:
-  """Runs one episode per seed with the deterministic policy; returns the returns [K].
+             max_steps: int = 100_000, on_frame: Callable | None = None, key: jax.Array | None = None) -> np.ndarray:
+  """Runs one episode per seed with the policy of `act_fn`; returns the returns [K].
 
-  `env_fn(seed)` builds an environment; `act_fn` is `learner.make_act_fn(deterministic=True)`.
+  `env_fn(seed)` builds an environment; `act_fn` is `learner.make_act_fn(deterministic=True)`
+  (the greedy policy), or `deterministic=False` to sample the policy, with the step's key
+  folded from `key` (without exploration noise).
   All episodes step together (one act call a step, batch K); finished ones are masked.
   `on_frame(k, obs, out)` is called for episode 0 at each step (for videos).
   With an LSTM predictor (rnn_pred) the carry is threaded through act_fn like prev_mu.
@@ -55,10 +57,10 @@ def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequen
                             jnp.int32 if spec.action.discrete else jnp.float32)
     is_first = np.ones(k, bool)
     carry = {"carry": nets.initial_carry(spec, k)} if spec.recurrent else {}
-    key = jax.random.PRNGKey(0)  # unused by the deterministic policy
+    key = jax.random.PRNGKey(0) if key is None else key  # the greedy policy ignores it
     zero = jnp.float32(0.0)
-    for _ in range(max_steps):
-      out = act_fn(params, obs, prev_mu, prev_action, is_first, zero, key, **carry)
+    for t in range(max_steps):
+      out = act_fn(params, obs, prev_mu, prev_action, is_first, zero, jax.random.fold_in(key, t), **carry)
       actions = np.asarray(out.action)
       if not spec.action.discrete:  # the env, and the predictor's next prev_action, see it clipped
         actions = np.clip(actions, spec.action.low, spec.action.high).astype(np.float32)

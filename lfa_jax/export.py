@@ -27,6 +27,8 @@ from lfa_jax import trainer
 from lfa_jax.checkpoint import CheckpointError
 
 PARAMS_DIR = "params"
+# How an evaluation acts: on the policy's mode, or by sampling it.
+POLICIES = ("greedy", "sample")
 
 
 def _target_params(config) -> nets.Params:
@@ -49,15 +51,23 @@ class Agent:
     return evaluation.env_seeds(self.config, seed_set, episodes)
 
   def evaluate(self, seeds: Sequence[int], max_steps: int = 100_000, video: Optional[str] = None,
-               seed_set: str = "explicit") -> dict:
-    """Deterministic returns on `seeds`; the summary names their `seed_set` ('report', 'select' or 'explicit')."""
-    act = learner_lib.make_act_fn(deterministic=True)
+               seed_set: str = "explicit", policy: str = "greedy") -> dict:
+    """Returns on `seeds`; the summary names their `seed_set` ('report', 'select' or 'explicit') and the `policy`.
+
+    `policy` 'greedy' acts on the policy's mode (argmax or mean), 'sample' samples it (keys
+    fixed by the first seed), without exploration noise.
+    """
+    if policy not in POLICIES:
+      raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    act = learner_lib.make_act_fn(deterministic=policy == "greedy")
     recorder = _VideoRecorder(self.params) if video else None
     returns = evaluation.evaluate(self.params, trainer.make_env_fn(self.config), seeds, act, max_steps=max_steps,
-                                  on_frame=recorder.add if recorder else None)
+                                  on_frame=recorder.add if recorder else None,
+                                  key=jax.random.PRNGKey(int(seeds[0]) if len(seeds) else 0))
     if recorder:
       recorder.write(video)
-    return {"env": self.config.env_name, "source": self.source, "seed_set": seed_set, "seeds": [int(s) for s in seeds],
+    return {"env": self.config.env_name, "source": self.source, "policy": policy, "seed_set": seed_set,
+            "seeds": [int(s) for s in seeds],
             "returns": [float(r) for r in returns], "mean": float(np.mean(returns)), "std": float(np.std(returns)),
             "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
 

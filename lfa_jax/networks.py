@@ -86,6 +86,7 @@ class NetSpec:
   lstm_hidden: int = 256
   lstm_layers: int = LSTM_LAYERS
   input_norm: str = "none"  # 'frame': the encoder sees each frame standardised per channel
+  pred_residual: bool = False  # the feedforward predictor outputs z_t + MLP(z_t, a_t)
 
   @property
   def dtype(self):
@@ -261,6 +262,7 @@ def make_spec(obs_shape: Sequence[int], action_spec: ActionSpec | gym.Space, con
       recurrent=config["variant"] == "rnn_pred",
       lstm_hidden=int(net["lstm_hidden"]),
       input_norm=net.get("input_norm", "none"),
+      pred_residual=bool(net.get("pred_residual", False)),
   )
 
 
@@ -368,14 +370,15 @@ def action_vector(action: jax.Array, spec: NetSpec) -> jax.Array:
 
 
 def predict(params: Params, z: jax.Array, action: jax.Array) -> jax.Array:
-  """P(z_t, a_t) -> estimate of z_{t+1}, [B, D]."""
+  """P(z_t, a_t) -> estimate of z_{t+1}, [B, D]; with `spec.pred_residual`, z_t + MLP(z_t, a_t)."""
   spec = params.spec
   if not spec.use_predictor:
     raise ValueError("this agent has no predictor (variant 'nodp')")
   if spec.recurrent:
     raise ValueError("variant 'rnn_pred' has an LSTM predictor; use predict_step or predict_sequence")
   inp = jnp.concatenate([z, action_vector(action, spec)], axis=-1)
-  return _modules(spec)["predictor"].apply({"params": params.predictor}, inp)
+  out = _modules(spec)["predictor"].apply({"params": params.predictor}, inp)
+  return z + out if spec.pred_residual else out
 
 
 def initial_carry(spec: NetSpec, batch: int) -> jax.Array:
