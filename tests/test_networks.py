@@ -435,3 +435,18 @@ def test_init_action_mean_sets_the_actor_bias_and_is_checked():
   cfg.net.init_action_mean = (0.0, 0.5)
   with pytest.raises(ValueError, match="one value per dimension"):
     nets.init(jax.random.PRNGKey(0), (16, 16, 3), FULL[3][1], cfg)
+
+
+def test_a_residual_predictor_starts_from_copying_the_latent():
+  from conftest import small_config
+  c = small_config()
+  c.net.pred_residual = True
+  spec = nets.ActionSpec("discrete", 3)
+  params = nets.init(jax.random.PRNGKey(0), (16, 16, 1), spec, c)
+  zeroed = params.replace(predictor=jax.tree_util.tree_map(jnp.zeros_like, params.predictor))
+  z = jax.random.normal(jax.random.PRNGKey(1), (5, 8))
+  a = jnp.array([0, 1, 2, 0, 1], jnp.int32)
+  np.testing.assert_allclose(np.asarray(nets.predict(zeroed, z, a)), np.asarray(z), atol=1e-6)
+  plain = params.replace(spec=dataclasses.replace(params.spec, pred_residual=False))
+  np.testing.assert_allclose(np.asarray(nets.predict(params, z, a)),
+                             np.asarray(z + nets.predict(plain, z, a)), rtol=1e-5, atol=1e-6)
