@@ -16,13 +16,13 @@ def _cpu_config(*overrides):
 def test_estimate_sums_the_takecover_cpu_schedule():
   c = _cpu_config()
   est = plan.estimate(c, TIMINGS)
-  # Stage 1: 10k random steps in chunks of 8 x 256; 3 epochs over 9,992 pairs in batches of 256.
+  # Stage 1: 10k random steps in chunks of 8 x 256; 15 epochs over 9,992 pairs in batches of 256.
   assert est["collect_s"] == pytest.approx(10_000 / 2048 * 1.0)
   assert est["pretrain_batches_per_epoch"] == 39
-  assert est["pretrain_s"] == pytest.approx(3 * 39 * 0.1)
-  # Stage 2: 93 rollouts take the run from 10,000 to 200,464 steps; one update every 400 steps.
-  assert (est["rollouts"], est["rep_updates"]) == (93, 200_464 // 400 - 10_000 // 400)
-  assert est["rep_s"] == pytest.approx(476 * 1.0)
+  assert est["pretrain_s"] == pytest.approx(15 * 39 * 0.1)
+  # Stage 2: 93 rollouts take the run from 10,000 to 200,464 steps; one update every 200 steps.
+  assert (est["rollouts"], est["rep_updates"]) == (93, 200_464 // 200 - 10_000 // 200)
+  assert est["rep_s"] == pytest.approx(952 * 1.0)
   assert est["ppo_s"] == pytest.approx(93 * 0.3)
   assert est["rollout_s"] == pytest.approx(93 * 2.0)
   assert est["act_s"] == pytest.approx(93 * 256 * 0.002)
@@ -32,7 +32,7 @@ def test_estimate_sums_the_takecover_cpu_schedule():
   assert est["stage2_s"] == pytest.approx(est["rollout_s"] + est["ppo_s"] + est["rep_s"] + est["eval_s"])
   assert est["total_s"] == pytest.approx(est["stage1_s"] + est["stage2_s"])
   text = plan.report(c, TIMINGS, est)
-  assert "Stage 1 total" in text and "Stage 2 total" in text and "476 representation updates" in text
+  assert "Stage 1 total" in text and "Stage 2 total" in text and "952 representation updates" in text
 
 
 def test_overrides_change_the_cadence_and_fixedrep_has_no_updates():
