@@ -24,6 +24,7 @@ from lfa_jax import config as config_lib
 from lfa_jax import health
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
+from lfa_jax import plan
 from lfa_jax import trainer
 
 _CONFIG = flags.DEFINE_string("config", "configs/takecover_cpu.py", "Base config file.")
@@ -36,28 +37,10 @@ _CACHE = flags.DEFINE_string("cache", None, "npz file caching the frames between
 _OUT = flags.DEFINE_string("out", None, "Write every measurement here as JSON.")
 
 
-def _parse_value(text: str):
-  for cast in (int, float):
-    try:
-      return cast(text)
-    except ValueError:
-      pass
-  return {"true": True, "false": False}.get(text.lower(), text)
-
-
 def _setting(base, spec: str):
+  """(name, config) of one --setting 'name:key=value,key=value' over a copy of `base`."""
   name, _, overrides = spec.partition(":")
-  c = base.copy_and_resolve_references()
-  for item in filter(None, overrides.split(",")):
-    key, _, value = item.partition("=")
-    group, field = key.rsplit(".", 1) if "." in key else ("", key)
-    target = c
-    for part in filter(None, group.split(".")):
-      target = target[part]
-    if field not in target:
-      raise KeyError(f"unknown config key {key!r} in setting {name!r}")
-    target[field] = type(target[field])(_parse_value(value)) if not isinstance(target[field], str) else value
-  return name, config_lib.validate(c)
+  return name, plan.apply_overrides(base.copy_and_resolve_references(), list(filter(None, overrides.split(","))))
 
 
 def _frames(config):

@@ -216,7 +216,6 @@ def _loss_terms(encoder, params: nets.Params, batch, policy_batch, key: jax.Arra
   z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(key, mu.shape)
   nll = losses.reconstruction_nll(nets.decode_logits(p, z), target, loss_cfg["recon"],
                                   loss_cfg.get("recon_sigma", 0.1))
-  names = ["recon", "kl"]
   terms = [jnp.mean(nll), loss_cfg["beta"] * losses.kl_cost(losses.gaussian_kl_per_dim(mu, logvar),
                                                              loss_cfg.get("free_bits", 0.0))]
   if spec.use_predictor:
@@ -226,21 +225,13 @@ def _loss_terms(encoder, params: nets.Params, batch, policy_batch, key: jax.Arra
     else:
       mu_tp1, _ = nets.encode(p, batch.next_obs)
       pred, _ = losses.prediction_loss(p, mu, batch.actions, mu_tp1, batch.mask, loss_cfg["stop_grad_target"])
-    names.append("pred")
     terms.append(loss_cfg["pred_coef"] * pred)
   if policy_batch is not None:
-    frozen = p.replace(actor=jax.lax.stop_gradient(p.actor), critic=jax.lax.stop_gradient(p.critic),
-                       q=jax.lax.stop_gradient(p.q))
-    mu_p, _ = nets.encode(p, policy_batch.obs)
-    x = nets.policy_input(spec, mu_p, jax.lax.stop_gradient(policy_batch.zhat))
-    _, m = losses.ppo_loss_from_config(
-        frozen, losses.PPOBatch(x, policy_batch.actions, policy_batch.logp, policy_batch.advantages,
-                                policy_batch.returns), loss_cfg)
+    _, m = losses.policy_term(p, policy_batch, loss_cfg)
     c = loss_cfg["policy_coef"]
-    names += ["policy_surrogate", "policy_value", "policy_entropy"]
     critic = loss_cfg["value_coef"] * m["ppo/value_loss"] + loss_cfg["q_coef"] * m.get("ppo/q_loss", 0.0)
     terms += [c * m["ppo/policy_loss"], c * critic, -c * loss_cfg["entropy_coef"] * m["ppo/entropy"]]
-  return jnp.stack(terms), names
+  return jnp.stack(terms), _loss_terms_names(spec, policy_batch is not None)
 
 
 def term_grad_norms(params: nets.Params, batch, policy_batch, key: jax.Array, loss_cfg: Mapping[str, Any]) -> dict:

@@ -302,17 +302,25 @@ def representation_loss(params: nets.Params, batch: RepBatch | SeqRepBatch, poli
     total = total + loss_cfg["pred_coef"] * pred
     metrics.update(pred_metrics)
   if policy_batch is not None:
-    frozen = params.replace(actor=jax.lax.stop_gradient(params.actor),
-                            critic=jax.lax.stop_gradient(params.critic),
-                            q=jax.lax.stop_gradient(params.q))
-    mu_p, _ = nets.encode(params, policy_batch.obs)
-    x = nets.policy_input(params.spec, mu_p, jax.lax.stop_gradient(policy_batch.zhat))
-    pol, pol_metrics = ppo_loss_from_config(
-        frozen, PPOBatch(x, policy_batch.actions, policy_batch.logp, policy_batch.advantages, policy_batch.returns,
-                         policy_batch.noise_std),
-        loss_cfg)
+    pol, _ = policy_term(params, policy_batch, loss_cfg)
     total = total + loss_cfg["policy_coef"] * pol
     metrics["rep/policy_term"] = pol
-    del pol_metrics
   metrics["rep/loss"] = total
   return total, metrics
+
+
+def policy_term(params: nets.Params, policy_batch: PolicyObsBatch, loss_cfg: Mapping[str, Any]):
+  """The PPO loss of rollout samples with mu_t recomputed by the current encoder: (loss, PPO metrics).
+
+  zhat_t is taken as acted (stop-gradient) and the actor, critic and Q head are held fixed,
+  so the gradient of this term reaches the encoder only.
+  """
+  frozen = params.replace(actor=jax.lax.stop_gradient(params.actor),
+                          critic=jax.lax.stop_gradient(params.critic),
+                          q=jax.lax.stop_gradient(params.q))
+  mu_p, _ = nets.encode(params, policy_batch.obs)
+  x = nets.policy_input(params.spec, mu_p, jax.lax.stop_gradient(policy_batch.zhat))
+  return ppo_loss_from_config(
+      frozen, PPOBatch(x, policy_batch.actions, policy_batch.logp, policy_batch.advantages, policy_batch.returns,
+                       policy_batch.noise_std),
+      loss_cfg)

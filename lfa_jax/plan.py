@@ -211,7 +211,10 @@ def estimate(config, timings: Timings, eval_len: Optional[float] = None) -> dict
 
 
 def _parse_value(text: str):
+  """A Python literal (100, 0.1, True, (0, 1)), 'true' / 'false' as bools, else the text itself."""
   import ast
+  if text.lower() in ("true", "false"):
+    return text.lower() == "true"
   try:
     return ast.literal_eval(text)
   except (ValueError, SyntaxError):
