@@ -22,8 +22,6 @@ from absl import app, flags
 
 from lfa_jax import config as config_lib
 from lfa_jax import health
-from lfa_jax import learner as learner_lib
-from lfa_jax import losses
 from lfa_jax import plan
 from lfa_jax import trainer
 
@@ -65,21 +63,12 @@ def main(argv):
   del argv
   base = config_lib.load_config_file(_CONFIG.value)
   train, held = _frames(base)
-  pairs = np.nonzero(train.successor)[0]
-  print(f"{len(train)} training frames ({len(pairs)} pairs), {len(held)} held-out frames", flush=True)
+  print(f"{len(train)} training frames ({int(train.successor.sum())} pairs), {len(held)} held-out frames", flush=True)
   rows = []
   for spec in _SETTING.value:
     name, config = _setting(base, spec)
-    env = trainer.make_env_fn(config)(0)
-    state = trainer.build(config, env.action_space)
-    env.close()
-    lrn = learner_lib.Learner(config)
-    rng = np.random.default_rng(0)
     t0 = time.perf_counter()
-    for u in range(1, _UPDATES.value + 1):
-      idx = rng.choice(pairs, int(config.train.rep_batch), replace=False)
-      batch = losses.RepBatch(train.obs[idx], train.actions[idx], train.obs[idx + 1], np.ones(len(idx), np.float32))
-      state, m = lrn.pretrain_step(state, batch)
+    for u, state, m, batch in health.pretrain_on_frames(config, train, _UPDATES.value):
       if u % _EVERY.value == 0 or u == _UPDATES.value:
         jax.block_until_ready(m)
         train_s = time.perf_counter() - t0
@@ -93,7 +82,7 @@ def main(argv):
               f"gap_mu={row['gap_closed_mu']:.3f} gap_z={row['gap_closed_sample']:.3f} "
               f"r2_mu={row['pixel_r2_mu']:.3f} pred/copy={pvc if pvc is None else round(pvc, 3)} "
               f"nonfinite={int(m['nonfinite'])}", flush=True)
-        t0 = time.perf_counter() - train_s
+        t0 = time.perf_counter() - train_s  # the measuring is not training time
   if _OUT.value:
     with open(_OUT.value, "w") as f:
       json.dump({"command": " ".join(sys.argv), "rows": rows}, f, indent=1)

@@ -341,6 +341,30 @@ def held_out_for(config, frames: int) -> HeldOut:
                         frames)
 
 
+def pretrain_on_frames(config, frames: HeldOut, updates: int, seed: int = 0):
+  """Stage 1 from scratch on `frames`: yields (update, state, metrics, batch) after each pre-training update.
+
+  A fresh train state for `config` takes `updates` `pretrain_step`s, each on
+  `train.rep_batch` within-episode pairs drawn without replacement by a Generator seeded
+  with `seed`. The state is donated to the next step: use it before asking for the next.
+  """
+  from lfa_jax import learner as learner_lib
+  from lfa_jax import trainer
+  env = trainer.make_env_fn(config)(0)
+  try:
+    state = trainer.build(config, env.action_space)
+  finally:
+    env.close()
+  step = learner_lib.Learner(config).pretrain_step
+  pairs = np.nonzero(frames.successor)[0]
+  rng = np.random.default_rng(seed)
+  for u in range(1, int(updates) + 1):
+    idx = rng.choice(pairs, int(config.train.rep_batch), replace=False)
+    batch = losses.RepBatch(frames.obs[idx], frames.actions[idx], frames.obs[idx + 1], np.ones(len(idx), np.float32))
+    state, metrics = step(state, batch)
+    yield u, state, metrics, batch
+
+
 def report(path, step: Optional[int] = None, frames: int = 1024) -> tuple[dict, nets.Params, HeldOut]:
   """Health figures of a training workdir or an exported folder (best checkpoint, else latest, else `step`)."""
   from lfa_jax import checkpoint as ckpt_lib

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from lfa_jax import health, learner as learner_lib, losses, trainer
+from lfa_jax import health, trainer
 from lfa_jax.config import default_config
 
 UPDATES = 150
@@ -50,16 +50,8 @@ def stage1_health(config, updates: int = UPDATES, train_frames: int = 2048, held
   seeds = [trainer.train_env_seed(config, i) for i in range(int(config.train.num_envs))]
   train = health.collect_frames(env_fn, seeds, train_frames)
   held = health.collect_frames(env_fn, health.health_seeds(config.seed, config.train.num_envs), held_frames)
-  env = env_fn(0)
-  state = trainer.build(config, env.action_space)
-  env.close()
-  step = learner_lib.Learner(config).pretrain_step
-  pairs = np.nonzero(train.successor)[0]
-  rng = np.random.default_rng(0)
-  for _ in range(updates):
-    idx = rng.choice(pairs, int(config.train.rep_batch), replace=False)
-    state, m = step(state, losses.RepBatch(train.obs[idx], train.actions[idx], train.obs[idx + 1],
-                                           np.ones(len(idx), np.float32)))
+  for _, state, m, _ in health.pretrain_on_frames(config, train, updates):
+    pass
   jax.block_until_ready(m)
   return health.measure(state.params, held, config.loss.recon, float(config.loss.recon_sigma))
 
