@@ -6,195 +6,27 @@
   python bin/plot.py latents runs/seed0 --out latents.png   # 2-D PCA of latents, coloured by return-to-go
   python bin/plot.py rep runs/seed0 --out rep.png           # representation health (rep/*) over training
 
+The first argument is the figure (curves, grid, latents, rep), the rest are workdirs.
 Curves: one line per workdir (thin) and, with several, their mean with a 95% t confidence band
-over workdirs at common steps.
+over workdirs at common steps. The figures are `lfa_jax.plots`.
 """
 
-import argparse
-import sys
+from absl import flags
 
-import matplotlib
+from lfa_jax import cli, plots
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from lfa_jax import metrics as metrics_lib  # noqa: E402
+_OUT = flags.DEFINE_string("out", None, "PNG to write.", required=True)
+_KEY = flags.DEFINE_string("key", "eval/return_mean", "Metric for curves.")
+_TITLE = flags.DEFINE_string("title", None, "Figure title (curves, rep).")
 
 
-def curves(workdirs, out, key="eval/return_mean", title=None):
-  from scipy import stats
-  series = []
-  fig, ax = plt.subplots(figsize=(7, 4.2))
-  for wd in workdirs:
-    recs = [r for r in metrics_lib.read_metrics(wd) if key in r]
-    if not recs:
-      print(f"warning: no '{key}' in {wd}", file=sys.stderr)
-      continue
-    steps = np.array([r["step"] for r in recs])
-    vals = np.array([float(r[key]) for r in recs])
-    series.append((steps, vals))
-    ax.plot(steps, vals, lw=1, alpha=0.45 if len(workdirs) > 1 else 1.0, label=str(wd) if len(workdirs) <= 5 else None)
-  if not series:
-    raise SystemExit(f"no workdir has metric '{key}'")
-  if len(series) > 1:
-    common = sorted(set.intersection(*[set(s.tolist()) for s, _ in series]))
-    if common:
-      grid = np.array([[v[list(s).index(c)] for c in common] for s, v in series])
-      mean = grid.mean(0)
-      sem = grid.std(0, ddof=1) / np.sqrt(len(series))
-      half = stats.t.ppf(0.975, len(series) - 1) * sem
-      ax.plot(common, mean, color="k", lw=2, label=f"mean of {len(series)}")
-      ax.fill_between(common, mean - half, mean + half, color="k", alpha=0.15, label="95% CI")
-  ax.set_xlabel("environment steps")
-  ax.set_ylabel(key)
-  ax.set_title(title or key)
-  ax.grid(alpha=0.3)
-  ax.legend(fontsize=7)
-  fig.tight_layout()
-  fig.savefig(out, dpi=120)
-  print(f"wrote {out}")
-
-
-REP_KEYS = ("rep/kl_total", "rep/active_units", "rep/gap_closed_mu", "rep/gap_closed_sample", "rep/pred_vs_copy",
-            "rep/grad_share/policy_surrogate")
-
-
-def rep(workdirs, out, title=None):
-  """The representation-health figures (rep/*, lfa_jax/health.py) over training, one panel each."""
-  fig, axes = plt.subplots(2, 3, figsize=(11, 5.6))
-  found = False
-  for ax, key in zip(axes.flat, REP_KEYS):
-    for wd in workdirs:
-      recs = [r for r in metrics_lib.read_metrics(wd) if key in r]
-      if recs:
-        found = True
-        ax.plot([r["step"] for r in recs], [float(r[key]) for r in recs], marker="o", ms=3, lw=1,
-                label=str(wd) if len(workdirs) > 1 else None)
-    ax.set_title(key, fontsize=9)
-    ax.set_xlabel("environment steps", fontsize=8)
-    ax.grid(alpha=0.3)
-    if key == "rep/grad_share/policy_surrogate":
-      ax.set_yscale("log")
-  if not found:
-    raise SystemExit("no workdir has rep/* metrics (they are logged at evaluations when eval.health_frames > 0)")
-  if len(workdirs) > 1:
-    axes.flat[0].legend(fontsize=7)
-  fig.suptitle(title or "representation health on held-out random-policy frames", fontsize=10)
-  fig.tight_layout()
-  fig.savefig(out, dpi=110)
-  print(f"wrote {out}")
-
-
-def _rollout_frames(workdir, steps, seed):
-  """Observations, latents, reconstructions, predictions and rewards of one deterministic episode."""
-  import jax
-  from lfa_jax import export, learner as learner_lib, networks as nets, trainer
-  agent = export.load_agent(workdir)
-  params, spec = agent.params, agent.params.spec
-  env = trainer.make_env_fn(agent.config)(seed)
-  act = learner_lib.make_act_fn(deterministic=True)
-  obs, _ = env.reset(seed=seed)
-  prev_mu = np.zeros((1, spec.latent_dim), np.float32)
-  prev_a = np.zeros((1,) if spec.action.discrete else (1, spec.action.size),
-                    np.int32 if spec.action.discrete else np.float32)
-  first = np.ones(1, bool)
-  carry = {"carry": nets.initial_carry(spec, 1)} if spec.recurrent else {}  # rnn_pred's LSTM carry
-  rec = {"obs": [], "mu": [], "recon": [], "pred": [], "reward": []}
-  decode = jax.jit(nets.decode)
-  if spec.recurrent:  # one LSTM step from the carry after this step, on (mu_t, a_t)
-    step = jax.jit(nets.predict_step)
-    predict = lambda params, mu, action: step(params, out.carry, mu, action)[1]
-  else:
-    predict = jax.jit(nets.predict) if spec.use_predictor else None
-  for _ in range(steps):
-    out = act(params, obs[None], prev_mu, prev_a, first, np.float32(0), jax.random.PRNGKey(0), **carry)
-    rec["obs"].append(obs)
-    rec["mu"].append(np.asarray(out.mu[0]))
-    rec["recon"].append(np.asarray(decode(params, out.mu))[0])
-    rec["pred"].append(np.asarray(decode(params, predict(params, out.mu, out.action)))[0] if predict else
-                       np.zeros_like(rec["recon"][-1]))
-    a = np.asarray(out.action[0])
-    if not spec.action.discrete:
-      a = np.clip(a, spec.action.low, spec.action.high)
-    obs, r, term, trunc, _ = env.step(a)
-    rec["reward"].append(r)
-    prev_mu, prev_a, first = out.mu, out.action, np.zeros(1, bool)
-    if spec.recurrent:
-      carry = {"carry": out.carry}
-    if term or trunc:
-      break
-  env.close()
-  return {k: np.asarray(v) for k, v in rec.items()}
-
-
-def grid(workdir, out, columns=8, seed=12345):
-  rec = _rollout_frames(workdir, 400, seed)
-  n = len(rec["obs"])
-  idx = np.linspace(0, max(n - 2, 0), columns).astype(int)
-  fig, axes = plt.subplots(3, columns, figsize=(1.6 * columns, 5.2))
-  rows = [("frame t", lambda i: rec["obs"][i] / 255.0), ("reconstruction", lambda i: rec["recon"][i]),
-          ("predicted t+1", lambda i: rec["pred"][i]), ]
-  for r, (name, get) in enumerate(rows):
-    for c, i in enumerate(idx):
-      img = get(i)
-      axes[r, c].imshow(img[..., 0] if img.shape[-1] == 1 else img, cmap="gray", vmin=0, vmax=1)
-      axes[r, c].set_xticks([])
-      axes[r, c].set_yticks([])
-      if r == 0:
-        axes[r, c].set_title(f"t={i}", fontsize=8)
-    axes[r, 0].set_ylabel(name, fontsize=8)
-  fig.tight_layout()
-  fig.savefig(out, dpi=110)
-  print(f"wrote {out}")
-
-
-def latents(workdirs, out, seeds=(101, 102, 103, 104), gamma=0.99):
-  mus, colour = [], []
-  for wd in workdirs:
-    for s in seeds:
-      rec = _rollout_frames(wd, 1000, s)
-      rewards = rec["reward"]
-      togo = np.zeros(len(rewards))
-      acc = 0.0
-      for t in range(len(rewards) - 1, -1, -1):
-        acc = rewards[t] + gamma * acc
-        togo[t] = acc
-      mus.append(rec["mu"])
-      colour.append(togo)
-  mu = np.concatenate(mus)
-  c = np.concatenate(colour)
-  centred = mu - mu.mean(0)
-  _, _, vt = np.linalg.svd(centred, full_matrices=False)
-  xy = centred @ vt[:2].T
-  fig, ax = plt.subplots(figsize=(5.5, 4.5))
-  sc = ax.scatter(xy[:, 0], xy[:, 1], c=c, s=5, cmap="viridis")
-  fig.colorbar(sc, label=f"discounted return-to-go (gamma {gamma})")
-  ax.set_xlabel("PC 1")
-  ax.set_ylabel("PC 2")
-  ax.set_title("encoder means mu_t, 2-D PCA")
-  fig.tight_layout()
-  fig.savefig(out, dpi=120)
-  print(f"wrote {out}")
-
-
-def main(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("kind", choices=["curves", "grid", "latents", "rep"])
-  p.add_argument("workdirs", nargs="+")
-  p.add_argument("--out", required=True)
-  p.add_argument("--key", default="eval/return_mean", help="metric for curves")
-  p.add_argument("--title", default=None)
-  a = p.parse_args(argv)
-  if a.kind == "curves":
-    curves(a.workdirs, a.out, a.key, a.title)
-  elif a.kind == "rep":
-    rep(a.workdirs, a.out, a.title)
-  elif a.kind == "grid":
-    grid(a.workdirs[0], a.out)
-  else:
-    latents(a.workdirs, a.out)
+def main(argv):
+  if len(argv) < 2:
+    raise ValueError(f"name the figure first: one of {', '.join(plots.KINDS)}, then the workdirs")
+  kind, *workdirs = argv[1:]
+  plots.plot(kind, workdirs, _OUT.value, _KEY.value, _TITLE.value)
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  cli.run(main)

@@ -11,14 +11,12 @@ Running again with the same workdir resumes from its latest intact checkpoint. A
 """
 
 from absl import app, flags, logging
-from ml_collections import config_flags
 
 from lfa_jax import cli, trainer
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file (configs/*.py).", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints, logs and the resolved config go.")
+_CONFIG = cli.define_config_flag()
+_WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints, logs and the resolved config go.", required=True)
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
-flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):

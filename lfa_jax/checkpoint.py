@@ -149,9 +149,19 @@ def write_config(workdir: str | os.PathLike, config) -> None:
   check_config(workdir, config)
   path = Path(workdir) / CONFIG_FILE
   new = json.loads(json.dumps(config_to_dict(config), default=list))
-  Path(workdir).mkdir(parents=True, exist_ok=True)
-  tmp = path.with_suffix(".json.tmp")
-  tmp.write_text(json.dumps(new, indent=2, sort_keys=True))
+  write_json_atomic(path, new)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, default=None) -> None:
+  """Writes `obj` as JSON (indent 2, sorted keys) to `<path>.tmp`, then renames it over `path`.
+
+  A reader never sees a half-written file: an interrupted write leaves the old file (or none).
+  The parent folder is created. `default` is json.dumps's, for values JSON has no type for.
+  """
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(path.name + ".tmp")
+  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=default))
   os.replace(tmp, path)
 
 

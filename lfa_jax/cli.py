@@ -8,7 +8,12 @@
   a missing file) become one line too. Anything else is a bug and keeps its traceback.
 
 Either way the process exits 2, without orbax's "Event loop is closed" noise at shutdown.
-Set LFA_TRACEBACK=1 to get the full traceback of an error from `main` instead.
+Set LFA_TRACEBACK=1 to get the full traceback of an error from `main` instead. `--help` exits 0.
+
+Flags are absl's. The flags several scripts share are defined here, once: `define_config_flag`
+(the experiment config, `--config` with its `--config.key=value` overrides) and `int_list`
+(a comma-separated integer flag's values). Flags defined through these functions belong to
+the script that calls them, so its `--help` lists them.
 """
 
 from __future__ import annotations
@@ -16,15 +21,68 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from pathlib import Path
+from typing import Optional
 
 from absl import app, flags
+from ml_collections import config_flags
 
+from lfa_jax import config as config_lib
 from lfa_jax.checkpoint import CheckpointError
+
+# Flags defined by the functions below are attributed to their caller (the script), not to this module.
+flags.disclaim_key_flags()
 
 EXIT_USAGE = 2
 # Exceptions whose message says what the user got wrong and how to fix it.
 USER_ERRORS = (CheckpointError, ValueError, KeyError, TypeError, FileNotFoundError, NotADirectoryError,
                PermissionError, NotImplementedError)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+# The experiment of the scripts whose --config is optional (plan, rep_levers, bench_learner, bench_seeds).
+DEFAULT_CONFIG = "configs/experiment.py:takecover,cpu"
+HELP_FLAGS = ("help", "helpshort", "helpfull", "helpxml", "?")
+
+
+def define_config_flag(required: bool = True, help_string: Optional[str] = None,
+                       lock_config: bool = True) -> flags.FlagHolder:
+  """The `--config` flag: an experiment config, with `--config.key=value` overrides; `.value` is the ConfigDict.
+
+  Every script that takes an experiment config defines it through this function, so what
+  `--config` accepts is decided here: `lfa_jax.config.config_flag` (config files, preset specs,
+  old config names; see `lfa_jax.config.load_config_file`), else ml_collections' config file flag.
+  Required by default; otherwise it defaults to DEFAULT_CONFIG. `config_file()` is the text given.
+  """
+  default = None if required else DEFAULT_CONFIG
+  define = getattr(config_lib, "config_flag", None)
+  if define is not None:
+    holder = define("config", default, **({"help_string": help_string} if help_string else {}),
+                    lock_config=lock_config)
+  else:
+    if default and not Path(default.partition(":")[0]).exists():
+      default = str(ROOT / default)
+    holder = config_flags.DEFINE_config_file("config", default, help_string or "Experiment config file.",
+                                             lock_config=lock_config)
+  flags.declare_key_flag("config")  # listed in the calling script's --help
+  if required:
+    flags.mark_flag_as_required("config")
+  return holder
+
+
+def config_file() -> str:
+  """The config file `--config` named (the default's when it was not given)."""
+  return config_flags.get_config_filename(flags.FLAGS["config"])
+
+
+def int_list(holder: flags.FlagHolder):
+  """The values of a comma-separated list flag as ints, None when it was not given; ValueError names the flag."""
+  if holder.value is None:
+    return None
+  try:
+    return [int(s) for s in holder.value]
+  except ValueError:
+    raise ValueError(f"--{holder.name} must be comma-separated integers, got {','.join(holder.value)!r}") from None
 
 
 def message(e: BaseException) -> str:
@@ -48,10 +106,18 @@ def _override_message(e: BaseException, argv) -> str:
           f"Check the spelling against lfa_jax/config.py default_config()")
 
 
+def _asks_help(argv) -> bool:
+  return any(a.lstrip("-").split("=")[0] in HELP_FLAGS for a in argv[1:] if a.startswith("-"))
+
+
 def parse_flags(argv):
-  """absl's flag parsing, with its errors as one line and exit status 2."""
+  """absl's flag parsing, with its errors as one line and exit status 2; --help exits 0 (absl's exits 1)."""
   try:
     return flags.FLAGS(argv)
+  except SystemExit as e:
+    if e.code == 1 and _asks_help(argv):
+      sys.exit(0)
+    raise
   except flags.Error as e:
     sys.exit(fail(f"{message(e)}. Pass --help for the flags"))
   except (AttributeError, KeyError) as e:  # ml_collections: an override of a key the config lacks
@@ -68,15 +134,21 @@ def quiet_exit(status: int) -> None:
   os._exit(status)
 
 
-def run(main) -> None:
-  """`app.run(main)` with one-line errors (module docstring)."""
+def call(fn, *args, user_errors=(), **kwargs):
+  """`fn(*args, **kwargs)`'s exit status: what it returns or, for one of USER_ERRORS (or `user_errors`) it
+  raises, EXIT_USAGE after its `error: ...` line (LFA_TRACEBACK=1: raised instead)."""
+  try:
+    return fn(*args, **kwargs)
+  except USER_ERRORS + tuple(user_errors) as e:
+    if os.environ.get("LFA_TRACEBACK", "0") == "1":
+      raise
+    return fail(message(e))
+
+
+def run(main, user_errors=()) -> None:
+  """`app.run(main)` with one-line errors (module docstring); `user_errors`: more exception types to treat so."""
   def wrapped(argv):
-    try:
-      status = main(argv)
-    except USER_ERRORS as e:
-      if os.environ.get("LFA_TRACEBACK", "0") == "1":
-        raise
-      status = fail(message(e))
+    status = call(main, argv, user_errors=user_errors)
     if status == EXIT_USAGE:
       quiet_exit(status)
     return status

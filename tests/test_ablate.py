@@ -1,4 +1,4 @@
-"""bin/ablate.py: baselines as variants of the LFA experiment, and its errors on bad input (run as a script)."""
+"""lfa_jax.ablate (bin/ablate.py): baselines as variants of the LFA experiment, and its errors on bad input."""
 
 import json
 import subprocess
@@ -7,9 +7,13 @@ from pathlib import Path
 
 import pytest
 
+from lfa_jax import ablate, cli
+from lfa_jax import config as config_lib
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--config.train.total_steps=512", "--config.eval.every=512", "--config.eval.episodes=2",
         "--config.log.checkpoint_every=512"]
+SEEDS = "0,42,123,456,789"  # bin/ablate.py's default --seeds
 
 
 def _ablate(*args, cwd=ROOT):
@@ -17,27 +21,28 @@ def _ablate(*args, cwd=ROOT):
   return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--variants", "joint,dreamer"], "unknown variant 'dreamer'; expected one of"),
-    (["--variants", "ppo_stack,ppo_stack"], "given twice"),
-    (["--variants", "ppo_stack", "--seeds", "0,42,0"], "duplicate seed(s) [0]"),
+@pytest.mark.parametrize("variants, seeds, message", [
+    ("joint,dreamer", SEEDS, "unknown variant 'dreamer'; expected one of"),
+    ("ppo_stack,ppo_stack", SEEDS, "given twice"),
+    ("ppo_stack", "0,42,0", "duplicate seed(s) [0]"),
 ])
-def test_bad_variants_fail_before_anything_trains(tmp_path, args, message):
-  r = _ablate("--config", str(ROOT / "configs" / "smoke.py"), "--workdir", str(tmp_path / "w"), *args)
-  assert r.returncode == 2, r.stderr[-2000:]
-  assert message in r.stderr
+def test_bad_variants_fail_before_anything_trains(tmp_path, capsys, variants, seeds, message):
+  base = config_lib.load_config_file(f"{ROOT / 'configs' / 'experiment.py'}:smoke")
+  status = cli.call(ablate.run, base, variants.split(","), seeds.split(","), str(tmp_path / "w"), False)
+  assert status == 2
+  assert message in capsys.readouterr().err
   assert not list((tmp_path / "w").glob("*/seed_*"))
 
 
 def test_a_baseline_config_as_the_experiment_is_refused(tmp_path):
-  r = _ablate("--config", str(ROOT / "configs" / "smoke_ppo_stack.py"), "--workdir", str(tmp_path),
+  r = _ablate("--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke,ppo_stack", "--workdir", str(tmp_path),
               "--variants", "ppo_stack")
   assert r.returncode == 2 and "--config must be an LFA experiment" in r.stderr
 
 
 @pytest.mark.slow
 def test_a_baseline_variant_trains_resumes_and_reports(tmp_path):
-  args = ["--config", str(ROOT / "configs" / "smoke.py"), "--workdir", str(tmp_path / "ablate"),
+  args = ["--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke", "--workdir", str(tmp_path / "ablate"),
           "--variants", "ppo_stack", "--seeds", "0,1", *TINY]
   r = _ablate(*args)
   assert r.returncode == 0, r.stderr[-3000:]

@@ -1,7 +1,6 @@
-"""lfa_jax.stats against independent computations, and bin/report.py on a hand-made ablation folder."""
+"""lfa_jax.stats against independent computations, and lfa_jax.report (bin/report.py) on a hand-made ablation folder."""
 
 import csv
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -10,19 +9,16 @@ import numpy as np
 import pytest
 from scipy import special
 
-from lfa_jax import stats
+from lfa_jax import cli, report, stats
 
-ROOT = Path(__file__).resolve().parents[1]
 A = np.array([950.0, 930.0, 975.0, 940.0, 960.0])
 B = np.array([780.0, 800.0, 760.0, 790.0, 770.0])
 T_975_DF4 = 2.7764451051977987  # Student t quantile 0.975 at 4 degrees of freedom (tables)
 
 
-def _report():
-  spec = importlib.util.spec_from_file_location("lfa_report", ROOT / "bin" / "report.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+def _report(*roots, **kwargs) -> int:
+  """bin/report.py's exit status for `roots` and its flags as keywords (errors: one line on stderr, 2)."""
+  return cli.call(report.write_report, [str(r) for r in roots], **kwargs)
 
 
 def test_describe_is_mean_sample_std_and_t_interval():
@@ -127,7 +123,7 @@ def test_report_writes_table4_layout_and_statistics(tmp_path):
             "fixedrep": dict(zip(SEEDS, A - np.array([100.0, 120.0, 90.0, 130.0, 110.0])))}
   _fake_ablation(tmp_path / "ablate", finals)
   out = tmp_path / "out"
-  assert _report().main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "2000"]) == 0
+  assert _report(tmp_path / "ablate", out=out, reps=2000) == 0
   md = (out / "ablations.md").read_text()
   assert "| Variant | Take Cover | Time (h) |" in md
   assert f"| NoDP | {B.mean():.1f} ± {B.std(ddof=1):.1f} | 2.00 |" in md
@@ -150,12 +146,11 @@ def test_report_names_missing_seeds_instead_of_averaging(tmp_path, capsys):
   path = tmp_path / "ablate" / "joint" / "seed_789" / "metrics.jsonl"
   path.write_text(json.dumps({"step": 1000, "eval/return_mean": 5.0}) + "\n")
   out = tmp_path / "out"
-  report = _report()
-  assert report.main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "100"]) == 1
+  assert _report(tmp_path / "ablate", out=out, reps=100) == 1
   err = capsys.readouterr().err
   assert "nodp: seed 456 no evaluation" in err and "joint: seed 789 unfinished" in err
   assert not (out / "ablations.md").exists()
-  assert report.main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "100", "--allow_missing"]) == 0
+  assert _report(tmp_path / "ablate", out=out, reps=100, allow_missing=True) == 0
   md = (out / "ablations.md").read_text()
   assert "Missing seeds" in md and "456 (no evaluation)" in md and "789 (unfinished" in md
   assert "(n=4 of 5)" in md
@@ -169,7 +164,7 @@ def test_report_writes_table5_beside_table4_with_its_own_bonferroni(tmp_path):
             "ppo_stack": dict(zip(SEEDS, C)), "sac_stack": dict(zip(SEEDS, B + 5.0))}
   _fake_ablation(tmp_path / "ablate", finals)
   out = tmp_path / "out"
-  assert _report().main([str(tmp_path / "ablate"), "--out", str(out), "--reps", "500"]) == 0
+  assert _report(tmp_path / "ablate", out=out, reps=500) == 0
   t4 = {r["variant"]: r for r in csv.DictReader(open(out / "ablations.csv"))}
   t5 = {r["variant"]: r for r in csv.DictReader(open(out / "baselines.csv"))}
   assert list(t4) == ["nodp", "joint"] and list(t5) == ["joint", "ppo_stack", "sac_stack"]  # paper orders
@@ -188,10 +183,9 @@ def test_report_puts_one_column_per_environment(tmp_path):
   _fake_ablation(tmp_path / "tc", {"joint": dict(zip(SEEDS, A)), "ppo_stack": dict(zip(SEEDS, B))})
   _fake_ablation(tmp_path / "cr", {"joint": dict(zip(SEEDS, B)), "ppo_stack": dict(zip(SEEDS, A))},
                  env="carracing")
-  report = _report()
-  args = [str(tmp_path / "tc"), str(tmp_path / "cr"), "--reps", "100"]
-  assert report.main(args) == 2  # several environments need --out
-  assert report.main(args + ["--out", str(tmp_path / "out")]) == 0
+  roots = (tmp_path / "tc", tmp_path / "cr")
+  assert _report(*roots, reps=100) == 2  # several environments need --out
+  assert _report(*roots, reps=100, out=tmp_path / "out") == 0
   md = (tmp_path / "out" / "baselines.md").read_text()
   assert "| Method | Take Cover | CarRacing | Time (h) |" in md
   assert (f"| PPO (4-frame stack) | {B.mean():.1f} ± {B.std(ddof=1):.1f} | {A.mean():.1f} ± {A.std(ddof=1):.1f} "
@@ -201,4 +195,4 @@ def test_report_puts_one_column_per_environment(tmp_path):
   assert [(r["env"], r["variant"]) for r in rows] == [("takecover", "joint"), ("takecover", "ppo_stack"),
                                                       ("carracing", "joint"), ("carracing", "ppo_stack")]
   assert not (tmp_path / "out" / "ablations.md").exists()  # no LFA variant besides joint
-  assert report.main([str(tmp_path / "tc"), str(tmp_path / "tc"), "--out", str(tmp_path / "o2")]) == 2
+  assert _report(tmp_path / "tc", tmp_path / "tc", out=tmp_path / "o2") == 2

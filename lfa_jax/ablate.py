@@ -1,0 +1,123 @@
+"""The paper's ablations (Table 4) and baselines (Table 5): every variant of one experiment, all seeds of a variant in one process.
+
+A variant is one of LFA's (joint, nodp, rnn_pred, fixedrep) or a frame-stack baseline
+(ppo_stack, sac_stack): the base config is always the LFA experiment, and a baseline runs on it
+through `lfa_jax.config.baseline_config` (same env, seeds, budget and evaluation, a 4-frame
+stack, no Stage 1), so every row of a table shares the same overrides.
+
+Variants run one after another; the seeds of a variant train together (`lfa_jax.multiseed`,
+`lfa_jax.baselines.train_seeds`). Folder layout under the root:
+
+    ablate.json          env, seeds, the variants asked for so far and each one's summary
+    <variant>/           one variant: seeds.json, summary.json (its wall-clock), config.json,
+      seed_<s>/          and per seed metrics.jsonl and checkpoints
+
+Running again resumes: finished variants are skipped, an interrupted one continues from its
+latest checkpoint. `lfa_jax.report` reads the folder.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+from lfa_jax import baselines
+from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import config as config_lib
+from lfa_jax import multiseed
+
+ABLATE_FILE = "ablate.json"
+
+
+def parse_variants(names) -> list[str]:
+  """The variant names, checked before anything trains: unknown or repeated names are errors."""
+  names = [n.strip() for n in names if n.strip()]
+  if not names:
+    raise ValueError("--variants is empty")
+  dupes = sorted({n for n in names if names.count(n) > 1})
+  if dupes:
+    raise ValueError(f"variant(s) {dupes} given twice in --variants")
+  for n in names:
+    if n not in config_lib.BASELINES:
+      try:
+        multiseed.check_variant(n)
+      except ValueError as e:
+        raise ValueError(f"{e}, or a baseline {config_lib.BASELINES}") from None
+  return names
+
+
+def variant_config(base, variant: str):
+  """The config of one row: an LFA variant of `base`, or a baseline on `base`'s experiment."""
+  if base.get("algo", "lfa") != "lfa":
+    raise ValueError(f"--config must be an LFA experiment (algo 'lfa'), got algo {base.algo!r}; baselines are "
+                     f"variants here: --variants ppo_stack,sac_stack with the LFA config they compare against")
+  if variant in config_lib.BASELINES:
+    return config_lib.baseline_config(base, variant)
+  c = base.copy_and_resolve_references()
+  with c.unlocked():
+    c.variant = variant
+  return config_lib.validate(c)
+
+
+def train_variant(config, variant: str, seeds, workdir: Path, progress: bool, seed_exec) -> dict:
+  if variant in config_lib.BASELINES:
+    return baselines.train_seeds(config, seeds, str(workdir), progress, seed_exec=seed_exec)
+  return multiseed.train(config, seeds, str(workdir), progress=progress, seed_exec=seed_exec)
+
+
+def finished(workdir: Path, config) -> bool:
+  """Whether the variant folder holds a run that reached the config's train.total_steps."""
+  path = workdir / multiseed.SUMMARY_FILE
+  if not path.exists():
+    return False
+  s = json.loads(path.read_text())
+  # LFA's summary has a stage ("joint" once Stage 2 runs); a baseline's has none.
+  return s.get("stage", "joint") == "joint" and int(s.get("env_steps", 0)) >= int(config.train.total_steps)
+
+
+def run(base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool = True,
+        seed_exec: Optional[str] = None) -> int:
+  """Trains every variant of `base` on `seeds` under `workdir` (module docstring); returns the exit status.
+
+  Bad variants, seeds or configs raise ValueError before anything trains (a variant's training
+  error is raised with its name in front). Returns 1 when a signal stopped a variant, else 0.
+  """
+  variants = parse_variants(variants)
+  seeds = multiseed.check_seeds(seeds)
+  configs = {v: variant_config(base, v) for v in variants}
+  root = Path(workdir)
+  root.mkdir(parents=True, exist_ok=True)
+  record_path = root / ABLATE_FILE
+  record = json.loads(record_path.read_text()) if record_path.exists() else {}
+  record.update({"env_name": base.env_name, "seeds": seeds})
+  record["variants"] = list(dict.fromkeys(record.get("variants", []) + variants))
+  results = record.setdefault("results", {})
+  for variant in variants:
+    config = configs[variant]
+    folder = root / variant
+    if finished(folder, config):
+      print(f"{variant}: finished earlier ({folder / multiseed.SUMMARY_FILE}); skipping")
+      results[variant] = json.loads((folder / multiseed.SUMMARY_FILE).read_text())
+      continue
+    print(f"{variant}: seeds {seeds} in {folder}", flush=True)
+    tick = time.perf_counter()
+    try:
+      summary = train_variant(config, variant, seeds, folder, progress, seed_exec)
+    except ckpt_lib.CheckpointError as e:
+      raise ckpt_lib.CheckpointError(f"{variant}: {e}") from e
+    except ValueError as e:
+      raise ValueError(f"{variant}: {e}") from e
+    summary["process_wall_s"] = time.perf_counter() - tick
+    results[variant] = summary
+    ckpt_lib.write_json_atomic(record_path, record, default=str)
+    print(f"{variant}: {summary['env_steps']} steps per seed, wall {summary['wall_s']:.0f} s, "
+          f"last eval {summary['last_eval']}", flush=True)
+    if summary.get("stopped"):
+      print("stopped by a signal; run the same command again to resume", file=sys.stderr)
+      return 1
+  ckpt_lib.write_json_atomic(record_path, record, default=str)
+  print(f"done: python bin/report.py {root}")
+  return 0
