@@ -364,7 +364,7 @@ def _tiny(name, **over):
 
 def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
   wd = tmp_path / "ppo"
-  summary = ppo_stack.train(_tiny("smoke_ppo_stack"), str(wd), progress=False)
+  summary = ppo_stack.train(_tiny("smoke,ppo_stack"), str(wd), progress=False)
   assert summary["env_steps"] == 512 and json.loads((wd / "config.json").read_text())["algo"] == "ppo_stack"
   config, params, _ = ppo_stack.load(wd)
   assert config.algo == "ppo_stack" and params.spec.obs_shape == (32, 32, 4)
@@ -373,11 +373,11 @@ def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
     export.load_agent(wd)
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'sac_stack'"):
-    sac_stack.train(_tiny("smoke_sac_stack"), str(wd), progress=False)
+    sac_stack.train(_tiny("smoke,sac_stack"), str(wd), progress=False)
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
     trainer.Trainer(_tiny("smoke", **{"train.pretrain_steps": 256}), str(wd), progress=False)
   with pytest.raises(ValueError, match="frame-stack baseline"):
-    trainer.train(_tiny("smoke_ppo_stack"), str(tmp_path / "other"), progress=False)
+    trainer.train(_tiny("smoke,ppo_stack"), str(tmp_path / "other"), progress=False)
 
 
 def test_workdirs_from_before_algo_existed_still_resume(tmp_path):
@@ -404,7 +404,7 @@ def _late_eval(wd):
 @pytest.mark.slow
 def test_sac_stack_learns_the_toy_motion_task_and_resumes(tmp_path):
   """4 frames reveal the square's heading; one frame cannot (random 16, best single frame ~16.2, optimum 31.5)."""
-  c = _tiny("smoke_sac_stack", **{"train.total_steps": 1280, "eval.every": 1280, "log.checkpoint_every": 640})
+  c = _tiny("smoke,sac_stack", **{"train.total_steps": 1280, "eval.every": 1280, "log.checkpoint_every": 640})
   summary = sac_stack.train(c, str(tmp_path / "sac"), progress=False)
   print("sac_stack toy:", summary)
   assert summary["env_steps"] == 1280
@@ -420,7 +420,7 @@ def test_sac_stack_learns_the_toy_motion_task_and_resumes(tmp_path):
 
 @pytest.mark.slow
 def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
-  c = _tiny("smoke_ppo_stack", **{"train.total_steps": 8192, "eval.every": 8192, "log.checkpoint_every": 8192,
+  c = _tiny("smoke,ppo_stack", **{"train.total_steps": 8192, "eval.every": 8192, "log.checkpoint_every": 8192,
                                   "eval.episodes": 8})
   summary = ppo_stack.train(c, str(tmp_path / "ppo"), progress=False)
   print("ppo_stack toy:", summary)
@@ -431,7 +431,7 @@ def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
 def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack(tmp_path):
   """Toy episodes truncate every 32 steps in all envs at once: discounts 0 there, a value bootstrap in the
   reward, and the next stack holds only the new episode's first frame."""
-  c = _tiny("smoke_ppo_stack")
+  c = _tiny("smoke,ppo_stack")
   tr = ppo_stack.Trainer(c, str(tmp_path / "ro"), progress=False)
   try:
     ro = tr.collect()
@@ -456,7 +456,7 @@ def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack(t
 
 def test_train_seeds_writes_a_variant_folder_that_resumes(tmp_path):
   from lfa_jax import baselines
-  c = _tiny("smoke_sac_stack", **{"train.total_steps": 256, "eval.every": 256, "eval.episodes": 1})
+  c = _tiny("smoke,sac_stack", **{"train.total_steps": 256, "eval.every": 256, "eval.episodes": 1})
   out = baselines.train_seeds(c, [0, 42], tmp_path, progress=False)
   assert out["env_steps"] == 256 and out["seeds"] == [0, 42] and not out["stopped"]
   assert sorted(out["last_eval"]) == ["0", "42"] and out["seed_exec"] == "loop"
@@ -480,7 +480,7 @@ def test_train_seeds_writes_a_variant_folder_that_resumes(tmp_path):
 
 @pytest.mark.parametrize("algo", ["ppo_stack", "sac_stack"])
 def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
-  lfa = config_lib.load_config_file("takecover_cpu")
+  lfa = config_lib.load_config_file("takecover,cpu")
   c = config_lib.baseline_config(lfa, algo)
   assert (c.algo, c.env.frame_stack, c.train.pretrain_steps, c.train.pretrain_epochs) == (algo, 4, 0, 0)
   for key in ("env_name", "seed"):
@@ -489,10 +489,10 @@ def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
     assert c[group].to_dict() == lfa[group].to_dict()
   assert c.train.total_steps == lfa.train.total_steps and c.net.compute_dtype == "auto"
   assert (lfa.algo, lfa.env.frame_stack) == ("lfa", 1)  # a copy: the LFA config is unchanged
-  # The config files are this function of the LFA ones.
-  for env in ("takecover", "carracing"):
-    for suffix in ("", "_cpu"):
-      assert (config_lib.load_config_file(f"{env}_{algo}{suffix}").to_dict()
+  # The baseline presets are this function of the LFA ones.
+  for env in ("takecover", "carracing", "defendline"):
+    for suffix in ("", ",cpu"):
+      assert (config_lib.load_config_file(f"{env},{algo}{suffix}").to_dict()
               == config_lib.baseline_config(config_lib.load_config_file(f"{env}{suffix}"), algo).to_dict())
   with pytest.raises(ValueError, match="not a frame-stack baseline"):
     config_lib.baseline_config(lfa, "dreamer")
@@ -508,7 +508,7 @@ def _lockstep_config(algo, seed=42):
   over = {"ppo_stack": {"train.total_steps": 512, "train.rollout_len": 32, "train.ppo_epochs": 2},
           "sac_stack": {"train.total_steps": 256, "train.rollout_len": 8, "sac.learning_starts": 128,
                         "sac.update_every": 16, "sac.batch": 16}}[algo]
-  c = _tiny(f"smoke_{algo}", **{"eval.every": 256, "eval.episodes": 1, "net.channels": (8, 16), "net.hidden": 32,
+  c = _tiny(f"smoke,{algo}", **{"eval.every": 256, "eval.episodes": 1, "net.channels": (8, 16), "net.hidden": 32,
                                 **over})
   c.seed = seed
   return c
@@ -572,7 +572,7 @@ def test_a_lockstep_update_matches_per_seed_updates():
 
 def test_ppo_stack_masks_a_crashed_step_out_of_its_update(tmp_path):
   """A step lost to an env crash gets advantage 0 (reward = its own value, discount 0) and mask 0."""
-  c = _tiny("smoke_ppo_stack", **{"train.rollout_len": 8})
+  c = _tiny("smoke,ppo_stack", **{"train.rollout_len": 8})
   tr = ppo_stack.Trainer(c, str(tmp_path / "run"), progress=False)
   step, calls = tr.vec.step, [0]
 
@@ -595,7 +595,7 @@ def test_ppo_stack_masks_a_crashed_step_out_of_its_update(tmp_path):
 
 
 def test_a_failed_baseline_start_leaves_the_workdir_untouched(tmp_path):
-  c = _tiny("smoke_ppo_stack")
+  c = _tiny("smoke,ppo_stack")
   c.env_name = "no_such_env"
   with pytest.raises(ValueError, match="unknown environment"):
     ppo_stack.Trainer(c, str(tmp_path / "run"), progress=False)

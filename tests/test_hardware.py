@@ -88,7 +88,7 @@ def test_validate_accepts_auto_and_make_spec_resolves_it(fake_cpu):
 
 
 def test_cpu_configs_default_to_auto():
-  for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu"):
+  for name in ("takecover,cpu", "carracing,cpu", "defendline,cpu"):
     assert config_lib.load_config_file(name).net.compute_dtype == "auto"
 
 

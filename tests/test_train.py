@@ -313,7 +313,7 @@ def test_kill_9_then_resume(tmp_path):
   checkpoint each time (mid-epoch in Stage 1) and ends with no record of any kind duplicated or lost."""
   wd = tmp_path / "run"
   epochs = 12
-  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", str(ROOT / "configs" / "smoke.py"),
+  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke",
          "--workdir", str(wd), "--noprogress", "--config.train.total_steps=4096",
          "--config.train.pretrain_steps=1024", f"--config.train.pretrain_epochs={epochs}", "--config.eval.every=2048",
          "--config.eval.episodes=2", "--config.log.checkpoint_every=512", "--config.train.rep_every=256",
@@ -349,7 +349,7 @@ def test_kill_9_then_resume(tmp_path):
 @pytest.mark.slow
 def test_sigterm_saves_and_exits_cleanly(tmp_path):
   wd = tmp_path / "run"
-  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", str(ROOT / "configs" / "smoke.py"),
+  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke",
          "--workdir", str(wd), "--noprogress", "--config.train.pretrain_steps=1024",
          "--config.train.pretrain_epochs=1", "--config.log.checkpoint_every=100000"]
   proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -396,7 +396,7 @@ def test_validate_names_the_field_and_its_range_before_anything_runs(tmp_path, f
 
 
 def _train_cli(wd, *overrides):
-  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", str(ROOT / "configs" / "smoke.py"),
+  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke",
          "--workdir", str(wd), "--noprogress", *overrides]
   return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
 
