@@ -10,7 +10,7 @@ workdir=${1:-runs/ablate_gpu}
 envs=${2:-takecover carracing defendline}
 roots=()
 for env in $envs; do
-  python bin/ablate.py --config "configs/$env.py" \
+  python bin/ablate.py --config "configs/experiment.py:$env" \
       --variants joint,nodp,rnn_pred,fixedrep,ppo_stack,sac_stack \
       --seeds 0,42,123,456,789 --workdir "$workdir/$env" --noprogress --seed_exec vmap
   roots+=("$workdir/$env")

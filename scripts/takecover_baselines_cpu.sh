@@ -6,7 +6,7 @@
 # Resumable: run it again after an interruption.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python bin/ablate.py --config configs/takecover_cpu.py --variants ppo_stack,sac_stack \
+python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants ppo_stack,sac_stack \
   --seeds 0,42,123,456,789 --workdir "${1:-runs/ablate}" --noprogress \
   --config.train.total_steps=20000 --config.train.pretrain_steps=4000 \
   --config.train.pretrain_epochs=2 --config.eval.every=4000 \

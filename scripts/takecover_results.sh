@@ -7,7 +7,7 @@ run=${1:-runs/takecover}
 out=results/takecover
 mkdir -p "$out"
 cp "$run/metrics.jsonl" "$out/metrics.jsonl"
-python bin/plot.py curves "$run" --out "$out/curve.png" --title "Take Cover, configs/takecover_cpu.py, seed 0"
+python bin/plot.py curves "$run" --out "$out/curve.png" --title "Take Cover, preset takecover,cpu, seed 0"
 python bin/plot.py curves "$run" --out "$out/train_curve.png" --key train/episode_return --title "Take Cover training episodes"
 python - "$run" "$out" <<'PY'
 import sys
