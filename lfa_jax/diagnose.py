@@ -1,0 +1,114 @@
+"""Representation health as printed tables: of a saved agent (bin/health.py) and of Stage 1 under several settings (bin/rep_levers.py).
+
+`workdir_health` measures a trained LFA agent on held-out random-policy frames and prints KL
+(total), active units, the share of the mean-frame-to-perfect NLL gap that the reconstruction
+closes (at z = mu and at a posterior sample), pixel R^2 and the predictor's error against
+copying the latent; its grid shows frames, their reconstructions, the next frames and the
+decoded predictions of them.
+
+`stage1_levers` trains a fresh VAE + predictor per setting (a list of config overrides of one
+base config) with `pretrain_step` for a number of updates on the same random-policy frames, and
+measures every setting on the same held-out frames every few updates: one row per
+measurement, printed and written as JSON.
+
+`lfa_jax.health` defines every figure.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Optional, Sequence
+
+import jax
+import numpy as np
+
+from lfa_jax import health
+from lfa_jax import plan
+from lfa_jax import trainer
+
+SUMMARY = ("kl_total", "active_units", "gap_closed_mu", "gap_closed_sample", "pixel_r2_mu", "pixel_r2_sample",
+           "pred_vs_copy", "nll_mean_frame", "nll_floor", "nll_recon_mu", "nll_recon_sample")
+# What a user can get wrong here besides lfa_jax.cli's USER_ERRORS: a workdir whose agent has no decoder.
+USER_ERRORS = (health.HealthError,)
+
+
+def workdir_health(workdir, step: Optional[int] = None, frames: int = 1024, out: Optional[str] = None,
+                   grid: Optional[str] = None) -> dict:
+  """Health figures of the agent in `workdir` (checkpoint `step`: default best, else latest) on `frames`
+  held-out frames, printed; written as JSON to `out` and as a PNG grid to `grid` when given."""
+  if frames < 2:
+    raise ValueError(f"--frames must be >= 2, got {frames}")
+  figures, params, held = health.report(workdir, step, frames)
+  if grid:
+    health.write_grid(params, held, grid)
+  print(f"{figures['source']}: {figures['frames']} held-out frames of {figures['env']}")
+  for k in SUMMARY:
+    v = figures[k]
+    print(f"  {k:18s} {v if v is None or isinstance(v, int) else round(v, 4)}")
+  if out:
+    with open(out, "w") as f:
+      json.dump(figures, f, indent=1)
+    print(f"wrote {out}")
+  if grid:
+    print(f"wrote {grid}")
+  return figures
+
+
+def setting(base, spec: str):
+  """(name, config) of one setting 'name:key=value,key=value' over a copy of `base`."""
+  name, _, overrides = spec.partition(":")
+  return name, plan.apply_overrides(base.copy_and_resolve_references(), list(filter(None, overrides.split(","))))
+
+
+def frames_for(config, train_frames: int, held_frames: int, cache: Optional[str] = None):
+  """(training frames, held-out frames) of random-policy play in `config`'s envs, from / to the npz `cache`."""
+  if cache:
+    try:
+      z = np.load(cache)
+      return (health.HeldOut(z["tr_obs"], z["tr_actions"], z["tr_successor"]),
+              health.HeldOut(z["ho_obs"], z["ho_actions"], z["ho_successor"]))
+    except FileNotFoundError:
+      pass
+  env_fn = trainer.make_env_fn(config)
+  n = int(config.train.num_envs)
+  train = health.collect_frames(env_fn, [trainer.train_env_seed(config, i) for i in range(n)], train_frames)
+  held = health.collect_frames(env_fn, health.health_seeds(config.seed, n), held_frames)
+  if cache:
+    np.savez(cache, tr_obs=train.obs, tr_actions=train.actions, tr_successor=train.successor,
+             ho_obs=held.obs, ho_actions=held.actions, ho_successor=held.successor)
+  return train, held
+
+
+def stage1_levers(base, settings: Sequence[str], updates: int = 300, every: int = 100, train_frames: int = 10_000,
+                  held_frames: int = 1024, cache: Optional[str] = None, out: Optional[str] = None,
+                  command: str = "") -> list[dict]:
+  """Stage 1 of `base` under each setting ('name:key=value,...'), side by side (module docstring).
+
+  Returns the rows; `out` gets them as JSON with `command` (the command line that made them).
+  """
+  train, held = frames_for(base, train_frames, held_frames, cache)
+  print(f"{len(train)} training frames ({int(train.successor.sum())} pairs), {len(held)} held-out frames", flush=True)
+  rows = []
+  for spec in settings:
+    name, config = setting(base, spec)
+    t0 = time.perf_counter()
+    for u, state, m, batch in health.pretrain_on_frames(config, train, updates):
+      if u % every == 0 or u == updates:
+        jax.block_until_ready(m)
+        train_s = time.perf_counter() - t0
+        fig = health.measure(state.params, held, config.loss.recon, float(config.loss.recon_sigma))
+        norms = health.term_grad_norms(state.params, batch, None, jax.random.PRNGKey(1), config.loss)
+        row = {"setting": name, "updates": u, "train_s": train_s, **{k: v for k, v in fig.items()
+                                                                     if not isinstance(v, list)}, **norms}
+        rows.append(row)
+        pvc = row["pred_vs_copy"]
+        print(f"{name:>14} u={u:5d} {train_s:7.1f}s  kl={row['kl_total']:7.2f} active={row['active_units']:2d} "
+              f"gap_mu={row['gap_closed_mu']:.3f} gap_z={row['gap_closed_sample']:.3f} "
+              f"r2_mu={row['pixel_r2_mu']:.3f} pred/copy={pvc if pvc is None else round(pvc, 3)} "
+              f"nonfinite={int(m['nonfinite'])}", flush=True)
+        t0 = time.perf_counter() - train_s  # the measuring is not training time
+  if out:
+    with open(out, "w") as f:
+      json.dump({"command": command, "rows": rows}, f, indent=1)
+  return rows

@@ -1,0 +1,132 @@
+"""Evaluating a saved agent end to end, as bin/evaluate.py does: which agent, which seeds, what is printed and written.
+
+`evaluate_workdir` needs only a workdir: its config.json and checkpoints/ (or params/, the
+exported params without optimiser state; see `lfa_jax.export`), or a multi-seed folder of
+bin/ablate.py with the position of one seed (`seed_index`). Seeds default to the run's
+'report' set (`seed_set`), which never overlaps the training seeds nor the 'select' seeds on
+which the in-training evaluations chose the best checkpoint; the printed line and the JSON
+(seed_set, seeds) say which set was used. Frame-stack baselines (config algo ppo_stack,
+sac_stack) evaluate through `lfa_jax.baselines.evaluate`: greedy policy, no video.
+
+The episode loop itself is `lfa_jax.evaluation`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional, Sequence
+
+from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import export
+
+SEED_SETS = ("report", "select")
+POLICIES = export.POLICIES
+
+
+def check_request(episodes: int, max_steps: int, seeds: Optional[Sequence[int]]) -> None:
+  """Raises ValueError for counts below 1 or an empty explicit seed list."""
+  if episodes < 1:
+    raise ValueError(f"--episodes must be >= 1, got {episodes}")
+  if max_steps < 1:
+    raise ValueError(f"--max_steps must be >= 1, got {max_steps}")
+  if seeds is not None and not seeds:
+    raise ValueError("--seeds is empty: give comma-separated integers (--seeds 1,2,3), or drop it to evaluate "
+                     "--episodes episodes on the config's evaluation seeds")
+
+
+def seed_text(summary: dict) -> str:
+  """'report seeds 1500003..1500102' and the like, for the printed summary."""
+  seeds = summary["seeds"]
+  span = f"{seeds[0]}..{seeds[-1]}" if seeds == list(range(seeds[0], seeds[0] + len(seeds))) else ",".join(map(str, seeds))
+  note = {"report": ", disjoint from the checkpoint-selection seeds",
+          "select": ", the checkpoint-selection seeds"}.get(summary["seed_set"], "")
+  return f"{summary['seed_set']} seeds {span}{note}"
+
+
+def saved_algo(workdir) -> str:
+  """The algorithm of the workdir's config.json (LFA's when it cannot be read: loading then says what is wrong)."""
+  try:
+    return ckpt_lib.saved_algo(ckpt_lib.load_config_dict(workdir))
+  except ckpt_lib.CheckpointError:
+    return ckpt_lib.DEFAULT_ALGO
+
+
+def load_agent(workdir, step: Optional[int] = None, seed_index: Optional[int] = None) -> export.Agent:
+  """The LFA agent of a workdir, or of seed `seed_index` of a multi-seed one (which needs it)."""
+  from lfa_jax import multiseed
+  if seed_index is not None:
+    return multiseed.load_seed_agent(workdir, seed_index, step=step)
+  if multiseed.is_multiseed_workdir(workdir):
+    raise export.CheckpointError(f"{workdir} is a multi-seed workdir (seeds "
+                                 f"{multiseed.read_seeds(workdir)}): pass --seed_index i")
+  return export.load_agent(workdir, step=step)
+
+
+def _baseline_workdir(workdir: str, algo: str, seed_index: Optional[int]) -> str:
+  """The single-run folder of a baseline: `workdir` itself, or its seed_<s>/ of a bin/ablate.py folder."""
+  from lfa_jax import baselines
+  seeds_file = Path(workdir) / baselines.SEEDS_FILE
+  if seed_index is not None:  # a bin/ablate.py baseline folder: seed_<s>/ is a full workdir
+    if not seeds_file.exists():
+      raise ValueError(f"--seed_index is for bin/ablate.py variant folders (with {baselines.SEEDS_FILE}); "
+                       f"{workdir} is a single run: drop --seed_index")
+    run_seeds = json.loads(seeds_file.read_text())["seeds"]
+    if not 0 <= seed_index < len(run_seeds):
+      raise ValueError(f"--seed_index {seed_index} is out of range: {workdir} holds seeds {run_seeds} "
+                       f"(indices 0..{len(run_seeds) - 1})")
+    return str(Path(workdir) / f"seed_{run_seeds[seed_index]}")
+  if seeds_file.exists():
+    run_seeds = json.loads(seeds_file.read_text())["seeds"]
+    raise ValueError(f"{workdir} is a bin/ablate.py folder of {algo!r} with seeds {run_seeds}: pass --seed_index i")
+  return workdir
+
+
+def _evaluate_baseline(workdir: str, algo: str, step, episodes, seeds, seed_set, policy, video, max_steps,
+                       seed_index) -> dict:
+  """Frame-stack baselines: no reconstruction video, same seeds and summary."""
+  from lfa_jax import baselines
+  workdir = _baseline_workdir(workdir, algo, seed_index)
+  if video:
+    raise ValueError(f"--video shows VAE reconstructions; algo {algo!r} has no VAE")
+  if policy != "greedy":
+    raise ValueError("--policy sample is for LFA agents; the baselines evaluate their greedy policy")
+  summary = baselines.evaluate(workdir, seeds, episodes, step, max_steps, seed_set)
+  print(f"{summary['env']} ({algo}): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
+        f"{summary['episodes']} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {summary['source']}; "
+        f"{seed_text(summary)})")
+  return summary
+
+
+def evaluate_workdir(workdir: str, step: Optional[int] = None, episodes: int = 10,
+                     seeds: Optional[Sequence[int]] = None, seed_set: str = "report", policy: str = "greedy",
+                     out: Optional[str] = None, video: Optional[str] = None, max_steps: int = 100_000,
+                     seed_index: Optional[int] = None) -> dict:
+  """Evaluates the agent saved in `workdir` (module docstring), prints one line and writes `out` as JSON.
+
+  `step`: the checkpoint (default: the best by eval return, else the latest). `seeds`: explicit
+  episode seeds, overriding `episodes` and `seed_set`. `policy`: 'greedy' (the mode) or 'sample'.
+  `video`: an mp4 of episode 0 (frame | reconstruction | predicted next frame; LFA only).
+  Returns the summary; a mistake in the arguments or an unusable workdir raises ValueError or
+  CheckpointError.
+  """
+  check_request(episodes, max_steps, seeds)
+  if seed_set not in SEED_SETS:
+    raise ValueError(f"--seed_set must be one of {SEED_SETS}, got {seed_set!r}")
+  seeds = list(seeds) if seeds else None
+  algo = saved_algo(workdir)
+  if algo != "lfa":
+    summary = _evaluate_baseline(workdir, algo, step, episodes, seeds, seed_set, policy, video, max_steps,
+                                 seed_index)
+  else:
+    agent = load_agent(workdir, step, seed_index)
+    used_set = "explicit" if seeds else seed_set
+    seeds = seeds or agent.eval_seeds(episodes, used_set)
+    summary = agent.evaluate(seeds, max_steps=max_steps, video=video, seed_set=used_set, policy=policy)
+    print(f"{agent.config.env_name} ({policy} policy): return {summary['mean']:.1f} +- {summary['std']:.1f} "
+          f"over {len(seeds)} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {agent.source}; "
+          f"{seed_text(summary)})")
+  if out:
+    with open(out, "w") as f:
+      json.dump(summary, f, indent=2)
+  return summary
