@@ -8,10 +8,11 @@ acting function
          noise_scale f32[], key) -> ActOutput(action, logp f32[n], value f32[n],
                                              mu f32[n, D], zhat f32[n, D])
 
-with prev_action / action f32[n, A] (continuous) or int32[n] (discrete). The
-actor calls it with fixed shapes only (n = N / env_groups), passes noise_scale
-as a float32 array and executes the returned action, continuous actions clipped
-to the Box bounds. Both are stored: `actions` as sampled (unclipped; its logp is
+with ActOutput = `networks.ActOutput` (importable from here too), and prev_action /
+action f32[n, A] (continuous) or int32[n] (discrete), as `networks.ActionSpec`
+describes them. The actor calls it with fixed shapes only (n = N / env_groups),
+passes noise_scale as a float32 array and executes the returned action, continuous
+actions clipped to the Box bounds. Both are stored: `actions` as sampled (unclipped; its logp is
 the one PPO needs) and `env_actions` as executed (clipped), which is what the
 replay and the predictor see. It feeds back prev_mu <- mu and prev_action <- the
 executed action per env. At an episode start is_first is True, and the act_fn
@@ -60,25 +61,16 @@ import logging
 import queue
 import threading
 import time
-from typing import Any, Callable, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
 
-import gymnasium as gym
 import jax
 import numpy as np
 
+from lfa_jax import networks as nets
+from lfa_jax.networks import ActOutput
 from lfa_jax.vector import EnvFn, VectorEnv
 
 log = logging.getLogger(__name__)
-
-
-class ActOutput(NamedTuple):
-  """What act_fn returns, for n envs (stand-ins may return this type)."""
-  action: Any  # f32[n, A] | int32[n]
-  logp: Any  # f32[n]
-  value: Any  # f32[n]
-  mu: Any  # f32[n, D]
-  zhat: Any  # f32[n, D]
-  carry: Any = None  # f32[n, carry_dim] with a recurrent predictor; None otherwise
 
 
 class ActorTiming(NamedTuple):
@@ -240,42 +232,20 @@ def rollout_targets(rollout: Rollout, gamma: float) -> GaeInputs:
 # -- action spaces ---------------------------------------------------------------------
 
 
-class ActionSpec(NamedTuple):
-  """How the actor stores and executes actions of one env's action space.
-
-  Stored actions are float32 [A] (continuous) or int32 indices 0..n-1
-  (discrete; the env receives index + start).
-  """
-  continuous: bool
-  shape: Tuple[int, ...]  # () for discrete, (A,) for continuous
-  dtype: np.dtype
-  low: Any = None
-  high: Any = None
-  n: int = 0
-  start: int = 0
+def _bounds(spec: nets.ActionSpec) -> Tuple[np.ndarray, np.ndarray]:
+  """A continuous spec's (low, high) as float32 [A]."""
+  return np.asarray(spec.low, np.float32), np.asarray(spec.high, np.float32)
 
 
-def make_action_spec(space: gym.Space) -> ActionSpec:
-  """ActionSpec of a Discrete or bounded 1-d Box space; raises for anything else."""
-  if isinstance(space, gym.spaces.Discrete):
-    return ActionSpec(False, (), np.dtype(np.int32), n=int(space.n), start=int(space.start))
-  if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
-    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
-      raise ValueError(f"continuous actions need finite Box bounds, got {space}")
-    return ActionSpec(True, tuple(space.shape), np.dtype(np.float32),
-                       low=space.low.astype(np.float32), high=space.high.astype(np.float32))
-  raise TypeError(f"actions must be Discrete or a 1-d Box, got {space}")
-
-
-def executed_actions(spec: ActionSpec, action: np.ndarray) -> np.ndarray:
+def executed_actions(spec: nets.ActionSpec, action: np.ndarray) -> np.ndarray:
   """The executed action in the stored form: continuous clipped to the bounds, discrete as is."""
-  return np.clip(action, spec.low, spec.high).astype(spec.dtype) if spec.continuous else action
+  return action if spec.discrete else np.clip(action, *_bounds(spec)).astype(spec.dtype)
 
 
-def to_env_actions(spec: ActionSpec, action: np.ndarray) -> np.ndarray:
+def to_env_actions(spec: nets.ActionSpec, action: np.ndarray) -> np.ndarray:
   """What the env executes: continuous clipped to the bounds, discrete shifted by start."""
-  if spec.continuous:
-    return np.clip(action, spec.low, spec.high)
+  if not spec.discrete:
+    return np.clip(action, *_bounds(spec))
   return action.astype(np.int64) + spec.start
 
 
@@ -350,7 +320,7 @@ class Actor:
                          shared_memory=shared_memory, step_timeout=step_timeout,
                          max_restarts=max_restarts)
     self.obs_shape = self.vec.obs_shape
-    self.action_spec = make_action_spec(self.vec.single_action_space)
+    self.action_spec = nets.ActionSpec.from_space(self.vec.single_action_space)
     self._state = None  # None, 'random' or 'policy': what the env state was last used for
     self._obs = None  # u8[N, *obs_shape], the observation to act on next
     self._is_first = np.ones(num_envs, bool)
@@ -399,9 +369,9 @@ class Actor:
 
   def _random_actions(self) -> np.ndarray:
     spec = self.action_spec
-    if spec.continuous:
-      return self._rng.uniform(spec.low, spec.high, (self.num_envs, *spec.shape)).astype(np.float32)
-    return self._rng.integers(0, spec.n, self.num_envs).astype(np.int32)
+    if not spec.discrete:
+      return self._rng.uniform(*_bounds(spec), (self.num_envs, *spec.shape)).astype(np.float32)
+    return self._rng.integers(0, spec.size, self.num_envs).astype(np.int32)
 
   def collect_random(self, num_steps: int) -> RandomRollout:
     """Steps every env ceil(num_steps / N) times with uniform random actions.
@@ -452,9 +422,8 @@ class Actor:
         raise ValueError(f"act_fn returned {name} of shape {got}; expected {shape} "
                          f"(n={n} envs per call, latent_dim={D}, action shape {spec.shape})")
     kind = np.asarray(out.action).dtype.kind
-    if spec.continuous != (kind == "f"):
-      raise TypeError(f"act_fn returned {np.asarray(out.action).dtype} actions for a "
-                      f"{'continuous' if spec.continuous else 'discrete'} action space")
+    if spec.discrete == (kind == "f"):
+      raise TypeError(f"act_fn returned {np.asarray(out.action).dtype} actions for a {spec.kind} action space")
     self._checked = True
 
   def _act_fn(self, params, obs, prev_mu, prev_action, is_first, noise, key, lo: int, hi: int):
@@ -554,7 +523,7 @@ class Actor:
     return Rollout(obs, actions, rewards, terminated, truncated, is_first, crashed, logp, values,
                    mu, zhat, final_values, last_value, self._obs.copy(), start_prev_mu,
                    start_prev_action, episode_return, episode_length, timing, env_actions,
-                   np.full((T, N), noise if spec.continuous else 0.0, np.float32))
+                   np.full((T, N), 0.0 if spec.discrete else noise, np.float32))
 
   def collect(self, params, noise_scale, key) -> Rollout:
     """Sync mode: one rollout of T steps of every env, all acted with `params`."""

@@ -6,14 +6,16 @@ Two optimiser groups, each Adam(3e-4, 0.9, 0.999) with decoupled weight decay
 
 * `pretrain_step(state, batch)`: Stage 1, L_VAE + L_pred on replay pairs.
 * `representation_update(state, batch, policy_batch)`: Stage 2, the joint loss.
-* `ppo_update(state, rollout)`: GAE, then `ppo_epochs` epochs of minibatches, all
-  inside one `lax.scan`, on the latents stored at acting time.
+* `ppo_update(state, rollout)`: `rl.ppo_update` (GAE, then `ppo_epochs` epochs of
+  minibatches inside one `lax.scan`) of the actor, critic and Q head, on the latents
+  stored at acting time.
 * `make_act_fn()`: the jitted acting function the host actor calls. For rnn_pred it
   also takes and returns the LSTM carry, which the actor threads per environment.
 
 Each step is one jit with the state donated. A step whose loss or gradients are
-not finite leaves params and optimiser state as they were and reports
-`nonfinite = 1`.
+not finite leaves params and optimiser state as they were (`rl.guarded_apply`) and
+reports `nonfinite = 1`. `rep_step` and `ppo_step` are those steps before jit, with the
+config given as `rl.freeze_config(config)`.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from flax import struct
 
 from lfa_jax import losses
 from lfa_jax import networks as nets
+from lfa_jax import rl
 
 REP_GROUP = ("encoder", "decoder", "predictor")
 POLICY_GROUP = ("actor", "critic", "q")
@@ -67,15 +70,6 @@ class Rollout(NamedTuple):
   mask: Any = None
 
 
-class ActOutput(NamedTuple):
-  action: jax.Array
-  logp: jax.Array
-  value: jax.Array
-  mu: jax.Array
-  zhat: jax.Array
-  carry: Any = None  # rnn_pred: the LSTM carry after this step [N, carry_dim]; None otherwise
-
-
 def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation:
   return optax.chain(
       optax.clip_by_global_norm(optim_cfg["max_grad_norm"]),
@@ -97,21 +91,6 @@ def init_state(key: jax.Array, params: nets.Params, config: Mapping[str, Any]) -
       key=key, rep_steps=zero(), ppo_steps=zero(), nonfinite_steps=zero())
 
 
-def _all_finite(tree) -> jax.Array:
-  leaves = jax.tree_util.tree_leaves(tree)
-  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.array(True)
-
-
-def _guarded_apply(opt, params: nets.Params, opt_state, names, grads: dict, loss: jax.Array):
-  """Applies `grads` to the `names` group unless loss or grads are non-finite; returns (params, opt_state, ok)."""
-  group = _group(params, names)
-  updates, new_opt_state = opt.update(grads, opt_state, group)
-  new_group = optax.apply_updates(group, updates)
-  ok = jnp.isfinite(loss) & _all_finite(grads)
-  keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
-  return params.replace(**keep(new_group, group)), keep(new_opt_state, opt_state), ok
-
-
 def _rep_grads(params: nets.Params, loss_fn):
   """Gradient of loss_fn(params) with respect to the representation group only."""
   def wrapped(group):
@@ -120,13 +99,15 @@ def _rep_grads(params: nets.Params, loss_fn):
   return loss, metrics, grads
 
 
-def _rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) -> tuple[TrainState, dict]:
+def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) -> tuple[TrainState, dict]:
+  """One representation update (policy_batch None: Stage 1's L_VAE + L_pred); `config` frozen."""
   opt = make_optimizer(config["optim"])
   key, k_loss = jax.random.split(state.key)
   loss_fn = functools.partial(losses.representation_loss, batch=batch, policy_batch=policy_batch,
                               key=k_loss, loss_cfg=config["loss"])
   loss, metrics, grads = _rep_grads(state.params, loss_fn)
-  params, opt_state, ok = _guarded_apply(opt, state.params, state.rep_opt_state, REP_GROUP, grads, loss)
+  group, opt_state, ok = rl.guarded_apply(opt, _group(state.params, REP_GROUP), state.rep_opt_state, grads, loss)
+  params = state.params.replace(**group)
   metrics = dict(metrics, **{"rep/grad_norm": optax.tree.norm(grads), "nonfinite": 1 - ok.astype(jnp.int32)})
   state = state.replace(params=params, rep_opt_state=opt_state, key=key,
                         rep_steps=state.rep_steps + ok.astype(jnp.int32),
@@ -134,45 +115,27 @@ def _rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) -
   return state, metrics
 
 
-def _ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, dict, tuple]:
+def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, dict, tuple]:
+  """One PPO update of the policy group on a rollout; `config` frozen. Returns (state, metrics, (advantages, returns))."""
   loss_cfg, train_cfg = config["loss"], config["train"]
-  opt = make_optimizer(config["optim"])
-  values = jnp.concatenate([rollout.values, rollout.last_value[None]], axis=0)
-  advantages = losses.gae(rollout.rewards, rollout.discounts, values, loss_cfg["lam"])
-  returns = advantages + rollout.values
-  t, n = rollout.rewards.shape
-  size = t * n
-  minibatch = train_cfg["minibatch"]
-  if size % minibatch:
-    raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
-  flat = jax.tree_util.tree_map(
-      lambda a: a.reshape(size, *a.shape[2:]),
-      losses.PPOBatch(rollout.x, rollout.actions, rollout.logp, advantages, returns, rollout.noise_std,
-                      rollout.mask))
+  base = state.params
 
-  def minibatch_step(carry, mb):
-    params, opt_state, ok_all = carry
-    def loss_fn(group):
-      return losses.ppo_loss_from_config(params.replace(**group), mb, loss_cfg)
-    (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(_group(params, POLICY_GROUP))
-    params, opt_state, ok = _guarded_apply(opt, params, opt_state, POLICY_GROUP, grads, loss)
-    return (params, opt_state, ok_all & ok), metrics
-
-  def epoch(carry, key):
-    perm = jax.random.permutation(key, size)
-    mbs = jax.tree_util.tree_map(lambda a: a[perm].reshape(size // minibatch, minibatch, *a.shape[1:]), flat)
-    return jax.lax.scan(minibatch_step, carry, mbs)
+  def loss_fn(group, mb):
+    return losses.ppo_loss_from_config(base.replace(**group), mb, loss_cfg)
 
   key, k_perm = jax.random.split(state.key)
-  (params, opt_state, ok), metrics = jax.lax.scan(
-      epoch, (state.params, state.policy_opt_state, jnp.array(True)),
-      jax.random.split(k_perm, train_cfg["ppo_epochs"]))
-  metrics = jax.tree_util.tree_map(jnp.mean, metrics)
-  metrics["nonfinite"] = 1 - ok.astype(jnp.int32)
-  metrics["ppo/advantage_mean"] = jnp.mean(advantages)
-  state = state.replace(params=params, policy_opt_state=opt_state, key=key, ppo_steps=state.ppo_steps + ok.astype(jnp.int32),
-                        nonfinite_steps=state.nonfinite_steps + 1 - ok.astype(jnp.int32))
-  return state, metrics, (advantages, returns)
+  out = rl.ppo_update(loss_fn, make_optimizer(config["optim"]), _group(base, POLICY_GROUP), state.policy_opt_state,
+                      k_perm, rollout.x, rollout, lam=loss_cfg["lam"], epochs=train_cfg["ppo_epochs"],
+                      minibatch=train_cfg["minibatch"])
+  ok = (out.skipped == 0).astype(jnp.int32)  # the update counts as applied only if no minibatch step was skipped
+  metrics = dict(out.metrics, **{"nonfinite": 1 - ok, "ppo/advantage_mean": jnp.mean(out.advantages)})
+  state = state.replace(params=base.replace(**out.params), policy_opt_state=out.opt_state, key=key,
+                        ppo_steps=state.ppo_steps + ok, nonfinite_steps=state.nonfinite_steps + 1 - ok)
+  return state, metrics, (out.advantages, out.returns)
+
+
+# The old private names, until every caller uses the public ones.
+_rep_step, _ppo_step, _freeze = rep_step, ppo_step, rl.freeze_config
 
 
 class Learner:
@@ -184,19 +147,12 @@ class Learner:
 
   def __init__(self, config: Mapping[str, Any]):
     self.config = config
-    cfg = _freeze(config)
-    self.pretrain_step = jax.jit(lambda s, b: _rep_step(s, b, None, cfg), donate_argnums=0)
-    self.representation_update = jax.jit(lambda s, b, p: _rep_step(s, b, p, cfg), donate_argnums=0)
-    self.ppo_update = jax.jit(lambda s, r: _ppo_step(s, r, cfg), donate_argnums=0)
+    cfg = rl.freeze_config(config)
+    self.pretrain_step = jax.jit(lambda s, b: rep_step(s, b, None, cfg), donate_argnums=0)
+    self.representation_update = jax.jit(lambda s, b, p: rep_step(s, b, p, cfg), donate_argnums=0)
+    self.ppo_update = jax.jit(lambda s, r: ppo_step(s, r, cfg), donate_argnums=0)
     self.act = make_act_fn(deterministic=False)
     self.act_deterministic = make_act_fn(deterministic=True)
-
-
-def _freeze(config: Mapping[str, Any]) -> dict:
-  """A plain nested dict copy of the config, so the jitted closures never see later mutations."""
-  if hasattr(config, "to_dict"):
-    config = config.to_dict()
-  return {k: _freeze(v) if isinstance(v, Mapping) else v for k, v in config.items()}
 
 
 def _act(params: nets.Params, obs, prev_mu, prev_action, is_first, noise_scale, key, carry=None, *,
@@ -236,12 +192,12 @@ def _act(params: nets.Params, obs, prev_mu, prev_action, is_first, noise_scale, 
     if not spec.action.discrete:
       action = action + noise_scale * jax.random.normal(k_noise, action.shape)
   noise = None if deterministic or spec.action.discrete else noise_scale
-  return ActOutput(action, nets.log_prob(dist, action, noise), nets.value(params, x), mu, zhat,
-                   carry if spec.recurrent else None)
+  return nets.ActOutput(action, nets.log_prob(dist, action, noise), nets.value(params, x), mu, zhat,
+                       carry if spec.recurrent else None)
 
 
 def make_act_fn(deterministic: bool = False):
-  """Jitted `act(params, obs, prev_mu, prev_action, is_first, noise_scale, key, carry=None) -> ActOutput`.
+  """Jitted `act(params, obs, prev_mu, prev_action, is_first, noise_scale, key, carry=None) -> nets.ActOutput`.
 
   `carry` (and ActOutput.carry) only for rnn_pred; see `_act`.
   """

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Mapping, NamedTuple, Optional, Sequence
 
 import flax.linen as nn
 import gymnasium as gym
@@ -43,11 +43,17 @@ LSTM_LAYERS = 2
 
 @dataclasses.dataclass(frozen=True)
 class ActionSpec:
-  """What the policy emits: `kind` 'continuous' (Box of `size`) or 'discrete' (`size` choices)."""
+  """What the policy emits and the envs execute.
+
+  `kind` 'continuous': a Box of `size` with bounds `low`, `high`; actions float32 [size].
+  `kind` 'discrete': `size` choices; actions int32 indices 0..size-1, which the env
+  receives as index + `start` (a gym Discrete space's start).
+  """
   kind: str
   size: int
   low: Optional[tuple] = None
   high: Optional[tuple] = None
+  start: int = 0
 
   def __post_init__(self):
     if self.kind not in ("continuous", "discrete"):
@@ -59,13 +65,43 @@ class ActionSpec:
   def discrete(self) -> bool:
     return self.kind == "discrete"
 
+  @property
+  def shape(self) -> tuple:
+    """The shape of one action: () discrete, (size,) continuous."""
+    return () if self.discrete else (self.size,)
+
+  @property
+  def dtype(self) -> np.dtype:
+    """The dtype actions are stored in: int32 discrete, float32 continuous."""
+    return np.dtype(np.int32) if self.discrete else np.dtype(np.float32)
+
   @classmethod
   def from_space(cls, space: gym.Space) -> "ActionSpec":
+    """The spec of a Discrete space or a 1-D Box with finite bounds; raises for anything else."""
     if isinstance(space, gym.spaces.Discrete):
-      return cls("discrete", int(space.n))
+      return cls("discrete", int(space.n), start=int(space.start))
     if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+      if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        raise ValueError(f"continuous actions need finite Box bounds, got {space}")
       return cls("continuous", int(space.shape[0]), tuple(map(float, space.low)), tuple(map(float, space.high)))
     raise TypeError(f"unsupported action space {space}; expected Discrete(n) or a 1-D Box")
+
+
+class ActOutput(NamedTuple):
+  """What an act function returns for n observations.
+
+  action int32 [n] | float32 [n, A], as sampled (continuous: before clipping to the
+  bounds); logp f32 [n], its log-density under the behaviour distribution; value f32 [n],
+  V of the observation. LFA's act function also returns mu and zhat f32 [n, D] (the
+  latent and its estimate fed to the policy) and, for rnn_pred, carry f32 [n, carry_dim]
+  (the LSTM carry after the step); None where an act function has no such output.
+  """
+  action: Any
+  logp: Any = None
+  value: Any = None
+  mu: Any = None
+  zhat: Any = None
+  carry: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,10 +109,10 @@ class NetSpec:
   """Static architecture; hashable, so it can sit in a pytree's treedef."""
   obs_shape: tuple
   action: ActionSpec
+  conv_impl: str  # `layers.IMPLS`; every config sets net.conv_impl
   latent_dim: int = 32
   channels: tuple = (32, 64, 128, 256)
   hidden: int = 256
-  conv_impl: str = "gemm"
   compute_dtype: str = "float32"
   use_predictor: bool = True
   q_head: bool = False
@@ -218,7 +254,8 @@ class LSTMPredictor(nn.Module):
     return jnp.concatenate(new, axis=-1), nn.Dense(self.out, name="head")(x)
 
 
-def _modules(spec: NetSpec):
+def modules(spec: NetSpec) -> dict:
+  """The flax module of each component of `spec` (encoder, decoder, predictor, actor, critic, q)."""
   side = spec.obs_shape[0] // 2 ** len(spec.channels)
   return dict(
       encoder=Encoder(spec.channels, spec.latent_dim, spec.conv_impl, spec.dtype),
@@ -284,7 +321,7 @@ def carry_dim(config: Mapping[str, Any]) -> int:
 @functools.partial(jax.jit, static_argnums=1)
 def init_from_spec(key: jax.Array, spec: NetSpec) -> Params:
   """One jit for all initialisers: eager init would compile one small program per kernel shape."""
-  m = _modules(spec)
+  m = modules(spec)
   k_enc, k_dec, k_pred, k_act, k_crit, k_q = jax.random.split(key, 6)
   obs = jnp.zeros((1, *spec.obs_shape), jnp.float32)
   z = jnp.zeros((1, spec.latent_dim), jnp.float32)
@@ -345,12 +382,12 @@ def encoder_input(obs: jax.Array, spec: NetSpec) -> jax.Array:
 def encode(params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
   """[B, H, W, C] -> (mu [B, D], logvar [B, D])."""
   spec = params.spec
-  return _modules(spec)["encoder"].apply({"params": params.encoder}, encoder_input(obs, spec))
+  return modules(spec)["encoder"].apply({"params": params.encoder}, encoder_input(obs, spec))
 
 
 def decode_logits(params: Params, z: jax.Array) -> jax.Array:
   """[B, D] -> pixel logits [B, H, W, C]."""
-  return _modules(params.spec)["decoder"].apply({"params": params.decoder}, z)
+  return modules(params.spec)["decoder"].apply({"params": params.decoder}, z)
 
 
 def decode(params: Params, z: jax.Array) -> jax.Array:
@@ -377,7 +414,7 @@ def predict(params: Params, z: jax.Array, action: jax.Array) -> jax.Array:
   if spec.recurrent:
     raise ValueError("variant 'rnn_pred' has an LSTM predictor; use predict_step or predict_sequence")
   inp = jnp.concatenate([z, action_vector(action, spec)], axis=-1)
-  out = _modules(spec)["predictor"].apply({"params": params.predictor}, inp)
+  out = modules(spec)["predictor"].apply({"params": params.predictor}, inp)
   return z + out if spec.pred_residual else out
 
 
@@ -394,7 +431,7 @@ def predict_step(params: Params, carry: jax.Array, z: jax.Array, action: jax.Arr
   if carry.shape != (z.shape[0], spec.carry_dim):
     raise ValueError(f"carry must have shape [B, {spec.carry_dim}] = {(z.shape[0], spec.carry_dim)}, got {carry.shape}")
   inp = jnp.concatenate([z, action_vector(action, spec)], axis=-1)
-  return _modules(spec)["predictor"].apply({"params": params.predictor}, carry, inp)
+  return modules(spec)["predictor"].apply({"params": params.predictor}, carry, inp)
 
 
 def predict_sequence(params: Params, z: jax.Array, actions: jax.Array, reset: jax.Array) -> jax.Array:
@@ -426,13 +463,13 @@ def policy_input(spec: NetSpec, mu: jax.Array, zhat: jax.Array) -> jax.Array:
 
 def policy(params: Params, x: jax.Array) -> PolicyDist:
   spec = params.spec
-  loc, log_std = _modules(spec)["actor"].apply({"params": params.actor}, x)
+  loc, log_std = modules(spec)["actor"].apply({"params": params.actor}, x)
   return PolicyDist(loc, log_std, spec.action.discrete)
 
 
 def value(params: Params, x: jax.Array) -> jax.Array:
   """V(x) [B]."""
-  return _modules(params.spec)["critic"].apply({"params": params.critic}, x)[..., 0]
+  return modules(params.spec)["critic"].apply({"params": params.critic}, x)[..., 0]
 
 
 def q_value(params: Params, x: jax.Array, action: jax.Array) -> jax.Array:
@@ -441,7 +478,7 @@ def q_value(params: Params, x: jax.Array, action: jax.Array) -> jax.Array:
   if not spec.q_head:
     raise ValueError("this agent has no Q head; set net.q_head=True")
   inp = jnp.concatenate([x, action_vector(action, spec)], axis=-1)
-  return _modules(spec)["q"].apply({"params": params.q}, inp)[..., 0]
+  return modules(spec)["q"].apply({"params": params.q}, inp)[..., 0]
 
 
 # ----------------------------------------------------------------------------- distributions

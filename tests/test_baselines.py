@@ -11,7 +11,7 @@ import pytest
 
 from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
-from lfa_jax import export, metrics, networks as nets, toy, trainer
+from lfa_jax import export, losses, metrics, networks as nets, toy, trainer
 from lfa_jax.baselines import framestack, ppo_stack, sac_stack
 
 from conftest import small_config
@@ -282,7 +282,7 @@ def test_ppo_loss_gradients_reach_every_conv_layer():
   params = ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c))
   rng = np.random.default_rng(0)
   b = 16
-  batch = ppo_stack.StackPPOBatch(
+  batch = losses.PPOBatch(
       rng.integers(0, 256, (b, *STACK)).astype(np.uint8), rng.integers(0, 3, b).astype(np.int32),
       np.full(b, -1.1, np.float32), rng.normal(size=b).astype(np.float32), rng.normal(size=b).astype(np.float32))
   grads, m = jax.grad(ppo_stack.stack_ppo_loss, has_aux=True)(params, batch, c.loss)
@@ -304,8 +304,8 @@ def test_ppo_stack_logp_is_under_the_noisy_behaviour_and_the_loss_matches_it():
   out = ppo_stack.act(params, stacks, jnp.float32(noise), jax.random.PRNGKey(1))
   dist = nets.policy(params, ppo_stack.features(params, stacks))
   chex.assert_trees_all_close(out.logp, nets.log_prob(dist, out.action, noise), atol=1e-5, rtol=1e-5)
-  batch = ppo_stack.StackPPOBatch(stacks, out.action, out.logp, rng.normal(size=b).astype(np.float32),
-                                  rng.normal(size=b).astype(np.float32), np.full(b, noise, np.float32))
+  batch = losses.PPOBatch(stacks, out.action, out.logp, rng.normal(size=b).astype(np.float32),
+                          rng.normal(size=b).astype(np.float32), np.full(b, noise, np.float32))
   _, m = ppo_stack.stack_ppo_loss(params, batch, c.loss)
   assert abs(float(m["ppo/approx_kl"])) < 1e-6 and float(m["ppo/clip_frac"]) == 0.0
 

@@ -131,7 +131,7 @@ def test_decode_range_and_shape(small_params, batches):
 def test_full_size_layer_shapes(channels):
   """96 -> 48 -> 24 -> 12 -> 6 in the encoder and back to 96 in the decoder (traced, not compiled)."""
   shapes = full_shapes(channels)
-  encoder, decoder = nets._modules(shapes.spec)["encoder"], nets._modules(shapes.spec)["decoder"]
+  encoder, decoder = nets.modules(shapes.spec)["encoder"], nets.modules(shapes.spec)["decoder"]
   obs = jax.ShapeDtypeStruct((2, 96, 96, channels), jnp.float32)
   z = jax.ShapeDtypeStruct((2, 32), jnp.float32)
   _, enc_inter = jax.eval_shape(

@@ -14,6 +14,10 @@ the same exploration noise as LFA (train.noise_start -> noise_end, linear),
 added to the policy's sample; as in LFA, logp is the density of that (unclipped)
 action under the behaviour distribution N(loc, std^2 + noise^2), and the PPO loss
 takes the new logp under the same noise (stored per sample).
+
+The update is `rl.ppo_update`, LFA's PPO update, with the loss `stack_ppo_loss` over
+all params: each minibatch's x is its frame stacks, which the encoder turns into the
+policy input inside the loss.
 """
 
 from __future__ import annotations
@@ -25,13 +29,13 @@ from typing import Any, Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
 
 from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
 from lfa_jax import networks as nets
+from lfa_jax import rl
 from lfa_jax.baselines import common
 
 ALGO = "ppo_stack"
@@ -66,12 +70,6 @@ class StackRollout(NamedTuple):
   mask: Any = None
 
 
-class ActOut(NamedTuple):
-  action: jax.Array
-  logp: jax.Array
-  value: jax.Array
-
-
 def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> nets.NetSpec:
   net = config.net
   common.encoder_module(config, obs_shape)  # checks the shape
@@ -83,17 +81,13 @@ def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> nets.NetSpec:
       q_head=False, init_log_std=float(net.init_log_std), init_action_mean=nets.init_action_mean(net, action_spec))
 
 
-def _encoder(spec: nets.NetSpec) -> nets.Encoder:
-  return nets.Encoder(spec.channels, spec.latent_dim, spec.conv_impl, spec.dtype)
-
-
 @functools.partial(jax.jit, static_argnums=1)
 def init_params(key: jax.Array, spec: nets.NetSpec) -> nets.Params:
   k_enc, k_act, k_crit = jax.random.split(key, 3)
-  modules = nets._modules(spec)  # pylint: disable=protected-access
+  modules = nets.modules(spec)
   x = jnp.zeros((1, spec.policy_input_dim), jnp.float32)
   return nets.Params(
-      encoder=_encoder(spec).init(k_enc, jnp.zeros((1, *spec.obs_shape), jnp.float32))["params"],
+      encoder=modules["encoder"].init(k_enc, jnp.zeros((1, *spec.obs_shape), jnp.float32))["params"],
       decoder=None, predictor=None,
       actor=modules["actor"].init(k_act, x)["params"],
       critic=modules["critic"].init(k_crit, x)["params"],
@@ -104,7 +98,7 @@ def features(params: nets.Params, obs: jax.Array) -> jax.Array:
   """u8 [B, H, W, kC] -> [B, 2D]."""
   if tuple(obs.shape[1:]) != params.spec.obs_shape:
     raise ValueError(f"stacks must have shape [B, {', '.join(map(str, params.spec.obs_shape))}], got {obs.shape}")
-  return common.features(_encoder(params.spec), params.encoder, obs)
+  return common.features(nets.modules(params.spec)["encoder"], params.encoder, obs)
 
 
 def init_state(key: jax.Array, params: nets.Params, config) -> PPOState:
@@ -120,61 +114,21 @@ def build(config, obs_shape, action_space) -> PPOState:
   return init_state(k_learner, init_params(k_init, spec), config)
 
 
-class StackPPOBatch(NamedTuple):
-  obs: jax.Array
-  actions: jax.Array
-  logp: jax.Array
-  advantages: jax.Array
-  returns: jax.Array
-  noise_std: Any = None
-  mask: Any = None
-
-
-def stack_ppo_loss(params: nets.Params, batch: StackPPOBatch, loss_cfg: Mapping[str, Any]):
-  """losses.ppo_loss with the policy input computed from the stacks by the (trained) encoder."""
-  x = features(params, batch.obs)
-  return losses.ppo_loss_from_config(
-      params, losses.PPOBatch(x, batch.actions, batch.logp, batch.advantages, batch.returns, batch.noise_std,
-                              batch.mask), loss_cfg)
+def stack_ppo_loss(params: nets.Params, batch: losses.PPOBatch, loss_cfg: Mapping[str, Any]):
+  """losses.ppo_loss on a batch whose x is frame stacks u8 [M, H, W, kC]: the (trained) encoder makes the policy input."""
+  return losses.ppo_loss_from_config(params, batch._replace(x=features(params, batch.x)), loss_cfg)
 
 
 def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
   loss_cfg, train_cfg = config["loss"], config["train"]
-  opt = learner_lib.make_optimizer(config["optim"])
-  values = jnp.concatenate([rollout.values, rollout.last_value[None]], axis=0)
-  advantages = losses.gae(rollout.rewards, rollout.discounts, values, loss_cfg["lam"])
-  returns = advantages + rollout.values
-  t, n = rollout.rewards.shape
-  size, minibatch = t * n, train_cfg["minibatch"]
-  if size % minibatch:
-    raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
-  flat = jax.tree_util.tree_map(lambda a: a.reshape(size, *a.shape[2:]),
-                                StackPPOBatch(rollout.obs, rollout.actions, rollout.logp, advantages, returns,
-                                              rollout.noise_std, rollout.mask))
-
-  def minibatch_step(carry, idx):
-    params, opt_state, bad = carry
-    mb = jax.tree_util.tree_map(lambda a: a[idx], flat)  # gather, so the stacks are never permuted whole
-    (loss, metrics), grads = jax.value_and_grad(stack_ppo_loss, has_aux=True)(params, mb, loss_cfg)
-    updates, new_opt_state = opt.update(grads, opt_state, params)
-    new_params = optax.apply_updates(params, updates)
-    ok = jnp.isfinite(loss) & learner_lib._all_finite(grads)  # pylint: disable=protected-access
-    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
-    metrics = dict(metrics, **{"ppo/grad_norm": optax.tree.norm(grads)})
-    return (keep(new_params, params), keep(new_opt_state, opt_state), bad + 1 - ok.astype(jnp.int32)), metrics
-
-  def epoch(carry, key):
-    perm = jax.random.permutation(key, size).reshape(size // minibatch, minibatch)
-    return jax.lax.scan(minibatch_step, carry, perm)
-
   key, k_perm = jax.random.split(state.key)
-  (params, opt_state, bad), metrics = jax.lax.scan(
-      epoch, (state.params, state.opt_state, jnp.zeros((), jnp.int32)),
-      jax.random.split(k_perm, train_cfg["ppo_epochs"]))
-  metrics = jax.tree_util.tree_map(jnp.mean, metrics)
-  metrics.update({"nonfinite": bad, "ppo/advantage_mean": jnp.mean(advantages)})
-  state = state.replace(params=params, opt_state=opt_state, key=key, updates=state.updates + 1,
-                        nonfinite_steps=state.nonfinite_steps + bad)
+  out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg), learner_lib.make_optimizer(config["optim"]),
+                      state.params, state.opt_state, k_perm, rollout.obs, rollout, lam=loss_cfg["lam"],
+                      epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"])
+  metrics = dict(out.metrics, **{"ppo/grad_norm": out.grad_norm, "nonfinite": out.skipped,
+                                 "ppo/advantage_mean": jnp.mean(out.advantages)})
+  state = state.replace(params=out.params, opt_state=out.opt_state, key=key, updates=state.updates + 1,
+                        nonfinite_steps=state.nonfinite_steps + out.skipped)
   return state, metrics
 
 
@@ -183,11 +137,11 @@ def make_update(config, seed_axis: str | None = None):
 
   seed_axis 'vmap' or 'map' (`lax.map`): states, rollouts and metrics carry a leading seed axis.
   """
-  cfg = learner_lib._freeze(config)  # pylint: disable=protected-access
+  cfg = rl.freeze_config(config)
   return jax.jit(common.over_seeds(lambda s, r: _update(s, r, cfg), seed_axis), donate_argnums=0)
 
 
-def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> ActOut:
+def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> nets.ActOutput:
   x = features(params, obs)
   dist = nets.policy(params, x)
   if deterministic:
@@ -198,7 +152,7 @@ def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> Act
     if not dist.discrete:
       action = action + noise_scale * jax.random.normal(k_noise, action.shape)
   noise = None if deterministic or dist.discrete else noise_scale  # logp under the behaviour distribution
-  return ActOut(action, nets.log_prob(dist, action, noise), nets.value(params, x))
+  return nets.ActOutput(action, nets.log_prob(dist, action, noise), nets.value(params, x))
 
 
 act = jax.jit(functools.partial(_act, deterministic=False))

@@ -30,7 +30,9 @@ actor step on the updated critics, the temperature step, then the Polyak update
 of the targets. The optimiser is SPEC's (AdamW 3e-4, wd 1e-5, clip 1.0) for the
 critic and the actor, plain Adam(optim.lr) for log_alpha. Time-limit truncations
 bootstrap (only `terminated` stops the target); rewards are scaled by
-loss.reward_scale inside the update.
+loss.reward_scale inside the update. The non-finite guard (`rl.all_finite`,
+`rl.keep_if`) covers the whole update: if any of the three losses or gradients is not
+finite, none of the steps is applied.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +52,7 @@ from flax import struct
 from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
 from lfa_jax import networks as nets
+from lfa_jax import rl
 from lfa_jax.baselines import common, framestack
 
 ALGO = "sac_stack"
@@ -61,10 +64,10 @@ _LOG_2PI = math.log(2 * math.pi)
 class SACSpec:
   obs_shape: tuple
   action: nets.ActionSpec
+  conv_impl: str  # `layers.IMPLS`; every config sets net.conv_impl
   latent_dim: int = 32
   channels: tuple = (32, 64, 128, 256)
   hidden: int = 256
-  conv_impl: str = "matmul"
   compute_dtype: str = "float32"
 
   @property
@@ -102,19 +105,15 @@ class SACState:
   nonfinite_steps: jax.Array  # update calls skipped for a non-finite loss or gradient
 
 
-class ActOut(NamedTuple):
-  action: jax.Array
-
-
 # ----------------------------------------------------------------------------- networks
 
 
 def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> SACSpec:
   net = config.net
   common.encoder_module(config, obs_shape)
-  return SACSpec(tuple(int(s) for s in obs_shape), action_spec, int(net.latent_dim),
-                 tuple(int(c) for c in net.channels), int(net.hidden), net.conv_impl,
-                 hardware.resolve_compute_dtype(net.compute_dtype))
+  return SACSpec(obs_shape=tuple(int(s) for s in obs_shape), action=action_spec, conv_impl=net.conv_impl,
+                 latent_dim=int(net.latent_dim), channels=tuple(int(c) for c in net.channels), hidden=int(net.hidden),
+                 compute_dtype=hardware.resolve_compute_dtype(net.compute_dtype))
 
 
 def _modules(spec: SACSpec):
@@ -316,13 +315,12 @@ def _update(state: SACState, batch: framestack.Transitions, config) -> tuple[SAC
   new = new.replace(target_encoder=polyak(params.target_encoder, new.encoder, tau),
                     target_critic=polyak(params.target_critic, new.critic, tau))
 
-  ok = (jnp.isfinite(c_loss) & jnp.isfinite(a_loss) & jnp.isfinite(al_loss)
-        & learner_lib._all_finite((c_grads, a_grads, al_grad)))  # pylint: disable=protected-access
-  keep = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
+  ok = rl.all_finite(c_loss, a_loss, al_loss, c_grads, a_grads, al_grad)
+  opt_states = rl.keep_if(ok, (critic_opt_state, actor_opt_state, alpha_opt_state),
+                          (state.critic_opt_state, state.actor_opt_state, state.alpha_opt_state))
   bad = 1 - ok.astype(jnp.int32)
-  new_state = state.replace(params=keep(new, params), critic_opt_state=keep(critic_opt_state, state.critic_opt_state),
-                            actor_opt_state=keep(actor_opt_state, state.actor_opt_state),
-                            alpha_opt_state=keep(alpha_opt_state, state.alpha_opt_state), key=key,
+  new_state = state.replace(params=rl.keep_if(ok, new, params), critic_opt_state=opt_states[0],
+                            actor_opt_state=opt_states[1], alpha_opt_state=opt_states[2], key=key,
                             updates=state.updates + ok.astype(jnp.int32), nonfinite_steps=state.nonfinite_steps + bad)
   metrics = dict(c_metrics, **a_metrics, **{"sac/alpha": jnp.exp(new_state.params.log_alpha),
                                             "sac/alpha_loss": al_loss, "sac/critic_grad_norm": optax.tree.norm(c_grads),
@@ -335,7 +333,7 @@ def make_update(config, seed_axis: str | None = None):
 
   seed_axis 'vmap' or 'map' (`lax.map`): states, batches and metrics carry a leading seed axis.
   """
-  cfg = learner_lib._freeze(config)  # pylint: disable=protected-access
+  cfg = rl.freeze_config(config)
   return jax.jit(common.over_seeds(lambda s, b: _update(s, b, cfg), seed_axis), donate_argnums=0)
 
 

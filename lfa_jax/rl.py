@@ -1,0 +1,112 @@
+"""Pieces of the jitted update steps shared by LFA and the frame-stack baselines.
+
+* `freeze_config(config)`: the plain nested-dict copy of a config that a jitted step
+  closes over.
+* The non-finite guard: an update whose loss or gradients are not all finite leaves
+  params and optimiser state as they were. `all_finite` is the test, `keep_if` the
+  selection, `guarded_apply` one guarded optimiser step.
+* `ppo_update`: GAE advantages and returns of a rollout, then `epochs` passes over its
+  T x N samples in random minibatches, each a guarded step on a caller-supplied loss.
+  LFA trains its actor and critic on stored latents with it, ppo_stack its encoder,
+  actor and critic on frame stacks.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from lfa_jax import losses
+
+
+def freeze_config(config: Mapping[str, Any]) -> dict:
+  """A plain nested dict copy of the config, so the jitted closures never see later mutations."""
+  if hasattr(config, "to_dict"):
+    config = config.to_dict()
+  return {k: freeze_config(v) if isinstance(v, Mapping) else v for k, v in config.items()}
+
+
+# ----------------------------------------------------------------------------- the non-finite guard
+
+
+def all_finite(*trees) -> jax.Array:
+  """bool []: every element of every leaf of `trees` (losses, gradients) is finite."""
+  leaves = jax.tree_util.tree_leaves(trees)
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.array(True)
+
+
+def keep_if(ok: jax.Array, new, old):
+  """`new` where the bool [] `ok` holds, else `old`, leaf by leaf (two pytrees of one structure)."""
+  return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+
+def guarded_apply(opt: optax.GradientTransformation, params, opt_state, grads, loss: jax.Array):
+  """One `opt` step of `params` (the pytree trained) by `grads`, kept only if `loss` and `grads` are all finite.
+
+  Returns (params, opt_state, ok): the updated ones where ok, the given ones otherwise.
+  """
+  updates, new_opt_state = opt.update(grads, opt_state, params)
+  new_params = optax.apply_updates(params, updates)
+  ok = all_finite(loss, grads)
+  return keep_if(ok, new_params, params), keep_if(ok, new_opt_state, opt_state), ok
+
+
+# ----------------------------------------------------------------------------- PPO
+
+
+def gae_targets(rewards: jax.Array, discounts: jax.Array, values: jax.Array, last_value: jax.Array,
+                lam: float) -> tuple[jax.Array, jax.Array]:
+  """(advantages, returns = advantages + values), [T, N], from rewards, discounts, values [T, N] and last_value [N]."""
+  advantages = losses.gae(rewards, discounts, jnp.concatenate([values, last_value[None]], axis=0), lam)
+  return advantages, advantages + values
+
+
+class PPOResult(NamedTuple):
+  params: Any            # the trained pytree after the update
+  opt_state: Any
+  metrics: dict          # the loss's metrics, averaged over all epochs x minibatches steps
+  grad_norm: jax.Array   # f32 []: the global gradient norm, averaged the same way
+  skipped: jax.Array     # int32 []: minibatch steps skipped by the non-finite guard
+  advantages: jax.Array  # [T, N]
+  returns: jax.Array     # [T, N]
+
+
+def ppo_update(loss_fn: Callable, opt: optax.GradientTransformation, params, opt_state, key: jax.Array,
+               inputs: jax.Array, rollout, *, lam: float, epochs: int, minibatch: int) -> PPOResult:
+  """PPO's update on one time-major [T, N] rollout.
+
+  `rollout` has actions, logp, values, rewards, discounts [T, N] (actions [T, N, A] when
+  continuous), last_value [N], and noise_std, mask [T, N] or None (see `losses.PPOBatch`);
+  `inputs` [T, N, ...] is what the loss reads as the batch's x (latents or frame stacks).
+  Each of `epochs` passes permutes the T x N samples with its own key (split from `key`)
+  and takes one `guarded_apply` step on each run of `minibatch` of them, gathered from the
+  flat arrays; `loss_fn(params, batch: losses.PPOBatch) -> (loss, metrics)`, `params`
+  being the pytree trained.
+  """
+  advantages, returns = gae_targets(rollout.rewards, rollout.discounts, rollout.values, rollout.last_value, lam)
+  t, n = rollout.rewards.shape
+  size = t * n
+  if size % minibatch:
+    raise ValueError(f"rollout size {t}x{n}={size} must be divisible by train.minibatch={minibatch}")
+  flat = jax.tree_util.tree_map(
+      lambda a: a.reshape(size, *a.shape[2:]),
+      losses.PPOBatch(inputs, rollout.actions, rollout.logp, advantages, returns, rollout.noise_std, rollout.mask))
+
+  def minibatch_step(carry, idx):
+    params, opt_state, skipped = carry
+    mb = jax.tree_util.tree_map(lambda a: a[idx], flat)  # a gather: the inputs are never permuted whole
+    (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+    params, opt_state, ok = guarded_apply(opt, params, opt_state, grads, loss)
+    return (params, opt_state, skipped + 1 - ok.astype(jnp.int32)), (metrics, optax.tree.norm(grads))
+
+  def epoch(carry, key):
+    perm = jax.random.permutation(key, size).reshape(size // minibatch, minibatch)
+    return jax.lax.scan(minibatch_step, carry, perm)
+
+  (params, opt_state, skipped), (metrics, grad_norm) = jax.lax.scan(
+      epoch, (params, opt_state, jnp.zeros((), jnp.int32)), jax.random.split(key, epochs))
+  return PPOResult(params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics), jnp.mean(grad_norm), skipped,
+                   advantages, returns)
