@@ -116,7 +116,10 @@ def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) ->
 
 
 def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, dict, tuple]:
-  """One PPO update of the policy group on a rollout; `config` frozen. Returns (state, metrics, (advantages, returns))."""
+  """One PPO update of the policy group on a rollout; `config` frozen.
+
+  Returns (state, metrics, (advantages, returns)).
+  """
   loss_cfg, train_cfg = config["loss"], config["train"]
   base = state.params
 

@@ -13,6 +13,7 @@ import pytest
 from lfa_jax import learner as learner_lib
 from lfa_jax import losses
 from lfa_jax import networks as nets
+from lfa_jax import rl
 
 REP = ("encoder", "decoder", "predictor")
 POLICY = ("actor", "critic", "q")
@@ -240,6 +241,21 @@ def test_nonfinite_ppo_update_is_skipped(learners, fresh_state, batches, host_co
   assert int(metrics["nonfinite"]) == 1
   assert_bitwise_equal(before, (state.params, state.rep_opt_state, state.policy_opt_state))
   assert int(state.nonfinite_steps) == 1
+
+
+def test_guarded_apply_keeps_params_and_optimizer_state_on_a_nonfinite_loss_or_gradient():
+  """rl.guarded_apply, the guard every update step uses, on a two-leaf pytree (eager, no learner)."""
+  opt = learner_lib.make_optimizer({"max_grad_norm": 1.0, "lr": 0.1, "b1": 0.9, "b2": 0.999, "weight_decay": 0.0})
+  params = {"a": jnp.ones(3), "b": jnp.zeros(())}
+  state = opt.init(params)
+  grads = {"a": jnp.full(3, 0.5), "b": jnp.asarray(1.0)}
+  new, new_state, ok = rl.guarded_apply(opt, params, state, grads, jnp.asarray(2.0))
+  assert bool(ok) and not np.array_equal(np.asarray(new["a"]), np.ones(3))
+  for bad_grads, bad_loss in ((grads, jnp.asarray(np.nan)), (dict(grads, b=jnp.asarray(np.inf)), jnp.asarray(2.0))):
+    kept, kept_state, ok = rl.guarded_apply(opt, new, new_state, bad_grads, bad_loss)
+    assert not bool(ok)
+    assert_bitwise_equal(jax.tree_util.tree_map(np.asarray, (new, new_state)), (kept, kept_state))
+  assert bool(rl.all_finite()) and not bool(rl.all_finite(jnp.ones(2), {"x": jnp.asarray([0.0, np.nan])}))
 
 
 # ----------------------------------------------------------------------------- acting

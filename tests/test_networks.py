@@ -362,6 +362,12 @@ def test_action_spec_validation():
     nets.ActionSpec("multibinary", 3)
   with pytest.raises(ValueError, match="size"):
     nets.ActionSpec("discrete", 0)
+  # What the actor stores and executes: shape, dtype, a Discrete space's start; bounds must be finite.
+  shifted = nets.ActionSpec.from_space(gym.spaces.Discrete(4, start=1))
+  assert (shifted.size, shifted.start, shifted.shape, shifted.dtype) == (4, 1, (), np.int32)
+  assert (box.shape, box.dtype, box.start) == ((2,), np.float32, 0)
+  with pytest.raises(ValueError, match="finite Box bounds"):
+    nets.ActionSpec.from_space(gym.spaces.Box(-np.inf, 1.0, (2,), np.float32))
 
 
 def test_unknown_config_key_in_configdict(small_obs_shape, make_config):

@@ -115,11 +115,12 @@ def build(config, obs_shape, action_space) -> PPOState:
 
 
 def stack_ppo_loss(params: nets.Params, batch: losses.PPOBatch, loss_cfg: Mapping[str, Any]):
-  """losses.ppo_loss on a batch whose x is frame stacks u8 [M, H, W, kC]: the (trained) encoder makes the policy input."""
+  """losses.ppo_loss on a batch whose x is frame stacks u8 [M, H, W, kC], made the policy input by the encoder."""
   return losses.ppo_loss_from_config(params, batch._replace(x=features(params, batch.x)), loss_cfg)
 
 
-def _update(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
+def update_step(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
+  """One PPO update (`rl.ppo_update` on `stack_ppo_loss`) of all params on a rollout; `config` frozen."""
   loss_cfg, train_cfg = config["loss"], config["train"]
   key, k_perm = jax.random.split(state.key)
   out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg), learner_lib.make_optimizer(config["optim"]),
@@ -138,7 +139,10 @@ def make_update(config, seed_axis: str | None = None):
   seed_axis 'vmap' or 'map' (`lax.map`): states, rollouts and metrics carry a leading seed axis.
   """
   cfg = rl.freeze_config(config)
-  return jax.jit(common.over_seeds(lambda s, r: _update(s, r, cfg), seed_axis), donate_argnums=0)
+  return jax.jit(common.over_seeds(lambda s, r: update_step(s, r, cfg), seed_axis), donate_argnums=0)
+
+
+_update = update_step  # the old private name, until every caller uses update_step
 
 
 def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> nets.ActOutput:

@@ -289,7 +289,8 @@ def build(config, obs_shape, action_space) -> SACState:
   return init_state(k_learner, init_params(k_init, spec, float(config.sac.init_alpha)), config)
 
 
-def _update(state: SACState, batch: framestack.Transitions, config) -> tuple[SACState, dict]:
+def update_step(state: SACState, batch: framestack.Transitions, config) -> tuple[SACState, dict]:
+  """One SAC update on a batch of transitions (see the module docstring); `config` frozen (`rl.freeze_config`)."""
   sac, loss_cfg = config["sac"], config["loss"]
   opt, alpha_opt = _optimizers(config)
   params = state.params
@@ -334,7 +335,10 @@ def make_update(config, seed_axis: str | None = None):
   seed_axis 'vmap' or 'map' (`lax.map`): states, batches and metrics carry a leading seed axis.
   """
   cfg = rl.freeze_config(config)
-  return jax.jit(common.over_seeds(lambda s, b: _update(s, b, cfg), seed_axis), donate_argnums=0)
+  return jax.jit(common.over_seeds(lambda s, b: update_step(s, b, cfg), seed_axis), donate_argnums=0)
+
+
+_update = update_step  # the old private name, until every caller uses update_step
 
 
 # ----------------------------------------------------------------------------- acting
