@@ -1,6 +1,6 @@
 """Actor throughput against raw vector-env throughput, with the learner disabled.
 
-  python bin/bench_actor.py [--envs takecover carracing] [--num_envs 8] [--workers 0 1]
+  python bin/bench_actor.py [--envs takecover,carracing] [--num_envs 8] [--workers 0,1]
                             [--steps 1024] [--rollout_len 32] [--act auto|real|standin]
 
 For each environment and worker count it prints
@@ -17,7 +17,6 @@ the actor's own overhead shows apart from the network's cost. Environments
 missing from lfa_jax.envs are skipped.
 """
 
-import argparse
 import functools
 import os
 import sys
@@ -26,17 +25,33 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from absl import app, flags
 
-from lfa_jax.actor import Actor, ActOutput, make_action_spec, to_env_actions
+from lfa_jax import cli
+from lfa_jax import networks as nets
+from lfa_jax.actor import Actor, to_env_actions
+from lfa_jax.networks import ActOutput
 from lfa_jax.vector import VectorEnv
 
 LATENT = 32
 
+_ENVS = flags.DEFINE_list("envs", ["takecover", "carracing"], "Environments, comma-separated.")
+_NUM_ENVS = flags.DEFINE_integer("num_envs", 8, "Envs per vector env.")
+_WORKERS = flags.DEFINE_list("workers", ["0", "1"], "Worker process counts to measure, comma-separated.")
+_STEPS = flags.DEFINE_integer("steps", 1024, "Env steps per measurement (CarRacing: a fourth).")
+_ROLLOUT_LEN = flags.DEFINE_integer("rollout_len", 32, "Steps per rollout.")
+_REPEATS = flags.DEFINE_integer("repeats", 2, "Interleaved rounds; the best of each is kept.")
+_ACT = flags.DEFINE_enum("act", "auto", ["auto", "real", "standin"], "Acting function: the learner's, or a stand-in.")
+_NO_PIPELINED = flags.DEFINE_bool("no_pipelined", False, "Skip the pipelined measurement.")
+_NO_NULL = flags.DEFINE_bool("no_null", False, "Skip the null act_fn (actor overhead) runs.")
+_CONV_IMPL = flags.DEFINE_string("conv_impl", None, "net.conv_impl of the real act_fn (default: the config's).")
+_COMPUTE_DTYPE = flags.DEFINE_string("compute_dtype", None, "net.compute_dtype of the real act_fn, e.g. bfloat16.")
+
 
 def standin_act_fn(obs_shape, action_space, key):
   """A jitted act_fn with the encoder's conv stack (32..256, k4 s2) and 2x256 MLP heads."""
-  spec = make_action_spec(action_space)
-  out_dim = spec.shape[0] if spec.continuous else spec.n
+  spec = nets.ActionSpec.from_space(action_space)
+  out_dim = spec.size
   keys = iter(jax.random.split(key, 16))
   convs, cin = [], obs_shape[-1]
   for cout in (32, 64, 128, 256):
@@ -46,7 +61,7 @@ def standin_act_fn(obs_shape, action_space, key):
   dense = lambda i, o: jax.random.normal(next(keys), (i, o)) * (1 / i) ** 0.5
   params = {"convs": convs, "mu": dense(side * side * 256, LATENT), "h": dense(2 * LATENT, 256),
             "h2": dense(256, 256), "pi": dense(256, out_dim), "v": dense(256, 1),
-            "pred": dense(LATENT + (out_dim if spec.continuous else 1), LATENT)}
+            "pred": dense(LATENT + (out_dim if not spec.discrete else 1), LATENT)}
 
   @jax.jit
   def act_fn(params, obs, prev_mu, prev_action, is_first, noise_scale, key):
@@ -55,11 +70,11 @@ def standin_act_fn(obs_shape, action_space, key):
       x = jax.nn.relu(jax.lax.conv_general_dilated(x, w, (2, 2), ((1, 1), (1, 1)),
                                                    dimension_numbers=("NHWC", "HWIO", "NHWC")))
     mu = x.reshape(x.shape[0], -1) @ params["mu"]
-    a_in = prev_action if spec.continuous else prev_action[:, None].astype(jnp.float32)
+    a_in = prev_action if not spec.discrete else prev_action[:, None].astype(jnp.float32)
     zhat = jnp.where(is_first[:, None], mu, jnp.concatenate([prev_mu, a_in], -1) @ params["pred"])
     h = jax.nn.relu(jax.nn.relu(jnp.concatenate([mu, zhat], -1) @ params["h"]) @ params["h2"])
     logits, value = h @ params["pi"], (h @ params["v"])[:, 0]
-    if spec.continuous:
+    if not spec.discrete:
       action = logits + noise_scale * jax.random.normal(key, logits.shape)
       logp = -0.5 * jnp.sum((action - logits) ** 2, -1)
     else:
@@ -72,15 +87,15 @@ def standin_act_fn(obs_shape, action_space, key):
 
 def null_act_fn(obs_shape, action_space, key):
   """A jitted act_fn that costs next to nothing: measures the actor's own overhead."""
-  spec = make_action_spec(action_space)
+  spec = nets.ActionSpec.from_space(action_space)
 
   @jax.jit
   def act_fn(params, obs, prev_mu, prev_action, is_first, noise_scale, key):
     n = obs.shape[0]
-    if spec.continuous:
-      action = jax.random.uniform(key, (n, *spec.shape), minval=spec.low, maxval=spec.high)
+    if not spec.discrete:
+      action = jax.random.uniform(key, (n, *spec.shape), minval=jnp.asarray(spec.low), maxval=jnp.asarray(spec.high))
     else:
-      action = jax.random.randint(key, (n,), 0, spec.n).astype(jnp.int32)
+      action = jax.random.randint(key, (n,), 0, spec.size).astype(jnp.int32)
     zeros = jnp.zeros(n)
     return ActOutput(action, zeros, zeros, prev_mu, prev_mu)
 
@@ -117,13 +132,13 @@ def pick_act_fn(obs_shape, action_space, key, want: str):
 def bench_raw(env_fns, workers: int, steps: int, seed: int) -> float:
   """VectorEnv steps/s (all envs, counted per env step) under uniform random actions."""
   with VectorEnv(env_fns, workers) as vec:
-    spec, rng = make_action_spec(vec.single_action_space), np.random.default_rng(seed)
+    spec, rng = nets.ActionSpec.from_space(vec.single_action_space), np.random.default_rng(seed)
     n = vec.num_envs
 
     def random_actions():
-      if spec.continuous:
-        return rng.uniform(spec.low, spec.high, (n, *spec.shape)).astype(np.float32)
-      return rng.integers(0, spec.n, n).astype(np.int32)
+      if not spec.discrete:
+        return rng.uniform(np.asarray(spec.low), np.asarray(spec.high), (n, *spec.shape)).astype(np.float32)
+      return rng.integers(0, spec.size, n).astype(np.int32)
 
     vec.reset()
     for _ in range(max(2, steps // (10 * n))):  # warm up
@@ -163,7 +178,7 @@ def bench_actor(env_fns, act_fn, params, workers: int, groups: int, mode: str, s
 
 def time_act_fn(act_fn, params, obs_shape, action_space, batch: int, repeats: int = 50) -> float:
   """Milliseconds per act_fn call at `batch`, results fetched to the host."""
-  spec = make_action_spec(action_space)
+  spec = nets.ActionSpec.from_space(action_space)
   obs = np.zeros((batch, *obs_shape), np.uint8)
   prev_mu = np.zeros((batch, LATENT), np.float32)
   prev_a = np.zeros((batch, *spec.shape), spec.dtype)
@@ -175,21 +190,9 @@ def time_act_fn(act_fn, params, obs_shape, action_space, batch: int, repeats: in
   return 1000 * (time.perf_counter() - start) / repeats
 
 
-def main(argv=None):
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--envs", nargs="+", default=["takecover", "carracing"])
-  parser.add_argument("--num_envs", type=int, default=8)
-  parser.add_argument("--workers", type=int, nargs="+", default=[0, 1])
-  parser.add_argument("--steps", type=int, default=1024, help="env steps per measurement (CarRacing: a fourth)")
-  parser.add_argument("--rollout_len", type=int, default=32)
-  parser.add_argument("--repeats", type=int, default=2, help="interleaved rounds; the best of each is kept")
-  parser.add_argument("--act", choices=["auto", "real", "standin"], default="auto")
-  parser.add_argument("--no_pipelined", action="store_true", help="skip the pipelined measurement")
-  parser.add_argument("--no_null", action="store_true", help="skip the null act_fn (actor overhead) runs")
-  parser.add_argument("--conv_impl", default=None, help="net.conv_impl of the real act_fn (default: the config's)")
-  parser.add_argument("--compute_dtype", default=None, help="net.compute_dtype of the real act_fn, e.g. bfloat16")
-  args = parser.parse_args(argv)
-  NET_OVERRIDES.update({k: v for k, v in (("conv_impl", args.conv_impl), ("compute_dtype", args.compute_dtype)) if v})
+def measure(env_names, num_envs: int, worker_counts, steps_per: int, rollout_len: int, repeats: int, act: str,
+            pipelined: bool, null: bool) -> None:
+  """Prints raw, actor and pipelined steps/s per environment and worker count (module docstring)."""
   print("$ python " + " ".join(sys.argv))
   from lfa_jax import hardware
   print("\n".join(hardware.header_lines()))
@@ -199,8 +202,8 @@ def main(argv=None):
   except ImportError as e:
     print(f"lfa_jax.envs is not importable ({e}); nothing to measure")
     return
-  for name in args.envs:
-    env_fns = [functools.partial(envs.make_env, name, seed=s) for s in range(args.num_envs)]
+  for name in env_names:
+    env_fns = [functools.partial(envs.make_env, name, seed=s) for s in range(num_envs)]
     try:
       probe = env_fns[0]()
     except Exception as e:  # noqa: BLE001 - a missing simulator skips that env
@@ -208,27 +211,27 @@ def main(argv=None):
       continue
     obs_shape, space = probe.observation_space.shape, probe.action_space
     probe.close()
-    steps = args.steps if name != "carracing" else max(args.steps // 4, args.num_envs * args.rollout_len)
-    act_fns = {"net": pick_act_fn(obs_shape, space, jax.random.PRNGKey(0), args.act)}
-    if not args.no_null:
+    steps = steps_per if name != "carracing" else max(steps_per // 4, num_envs * rollout_len)
+    act_fns = {"net": pick_act_fn(obs_shape, space, jax.random.PRNGKey(0), act)}
+    if null:
       act_fns["null"] = null_act_fn(obs_shape, space, jax.random.PRNGKey(0))
-    half = args.num_envs // 2
-    print(f"\n{name}: N={args.num_envs} envs, obs {obs_shape}, actions {space}, ~{steps} steps a measurement")
+    half = num_envs // 2
+    print(f"\n{name}: N={num_envs} envs, obs {obs_shape}, actions {space}, ~{steps} steps a measurement")
     for label, (act_fn, params, what) in act_fns.items():
-      print(f"  act_fn {label} = {what}: {time_act_fn(act_fn, params, obs_shape, space, args.num_envs):.2f} ms "
-            f"at batch {args.num_envs}, {time_act_fn(act_fn, params, obs_shape, space, half):.2f} ms at batch {half}")
-    modes = [("sync", 1), ("sync", 2)] + ([] if args.no_pipelined else [("pipelined", 2)])
-    for workers in args.workers:
+      print(f"  act_fn {label} = {what}: {time_act_fn(act_fn, params, obs_shape, space, num_envs):.2f} ms "
+            f"at batch {num_envs}, {time_act_fn(act_fn, params, obs_shape, space, half):.2f} ms at batch {half}")
+    modes = [("sync", 1), ("sync", 2)] + ([] if not pipelined else [("pipelined", 2)])
+    for workers in worker_counts:
       configs = [("raw", None, None)] + [(label, mode, groups) for label in act_fns for mode, groups in modes
-                                         if args.num_envs % groups == 0]
+                                         if num_envs % groups == 0]
       best = {}
-      for _ in range(args.repeats):  # interleaved, so a burst of load hits every config alike
+      for _ in range(repeats):  # interleaved, so a burst of load hits every config alike
         for label, mode, groups in configs:
           if label == "raw":
             result = (bench_raw(env_fns, workers, steps, seed=0), None)
           else:
             act_fn, params, _ = act_fns[label]
-            result = bench_actor(env_fns, act_fn, params, workers, groups, mode, steps, args.rollout_len)
+            result = bench_actor(env_fns, act_fn, params, workers, groups, mode, steps, rollout_len)
           key = (label, mode, groups)
           if key not in best or result[0] > best[key][0]:
             best[key] = result
@@ -243,5 +246,15 @@ def main(argv=None):
   print(f"\nload average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  NET_OVERRIDES.update({k: v for k, v in (("conv_impl", _CONV_IMPL.value), ("compute_dtype", _COMPUTE_DTYPE.value))
+                        if v})
+  measure(_ENVS.value, _NUM_ENVS.value, cli.int_list(_WORKERS), _STEPS.value, _ROLLOUT_LEN.value, _REPEATS.value,
+          _ACT.value, not _NO_PIPELINED.value, not _NO_NULL.value)
+  return 0
+
+
 if __name__ == "__main__":
-  main()
+  cli.run(main)

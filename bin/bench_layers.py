@@ -2,10 +2,10 @@
 """Conv layers, VAE and representation step, fwd+bwd ms per impl / dtype / environment, side by side.
 
   python bin/bench_layers.py                                   # C=1, batch 256, gemm vs matmul, f32 and bf16
-  python bin/bench_layers.py --channels 1 3 --what layers vae rep --repeats 5 --rounds 2
-  python bin/bench_layers.py --paths gemm-bf16 matmul-f32 --envs "" "GLIBC_TUNABLES=glibc.malloc.hugetlb=1"
+  python bin/bench_layers.py --channels 1,3 --what layers,vae,rep --repeats 5 --rounds 2
+  python bin/bench_layers.py --paths gemm-bf16,matmul-f32 --envs "" --envs "GLIBC_TUNABLES=glibc.malloc.hugetlb=1"
 
-Each environment variant (`--envs`: space-separated VAR=value assignments, e.g. XLA_FLAGS=... or
+Each environment variant (`--envs`, repeated: space-separated VAR=value assignments, e.g. XLA_FLAGS=... or
 GLIBC_TUNABLES=..., which must be set before the process starts) runs in its own child process; children
 are interleaved over `--rounds` and every path is interleaved with the others inside a child, so a busy
 machine slows all columns alike. Reported: median ms over all repeats, its ratio to the first column
@@ -44,7 +44,6 @@ What lost (kept out of layers.py; numbers are ratios to the variant kept, same r
   * float32 for the first / last layer only, in bf16 mode: no gain.
 """
 
-import argparse
 import json
 import os
 import shlex
@@ -52,8 +51,23 @@ import subprocess
 import sys
 import time
 
+from absl import app, flags
+
+from lfa_jax import cli
+
 PATHS_DEFAULT = ["matmul-f32", "matmul-bf16", "gemm-f32", "gemm-bf16"]
 WHAT_DEFAULT = ["layers", "vae", "rep"]
+WHAT = ("layers", "enc_dec", "vae", "rep")
+
+_BATCH = flags.DEFINE_integer("batch", 256, "Batch size.")
+_CHANNELS = flags.DEFINE_list("channels", ["1"], "Observation channels, comma-separated.")
+_PATHS = flags.DEFINE_list("paths", PATHS_DEFAULT, "impl-dtype, impl in flax/matmul/gemm, dtype f32/bf16.")
+_WHAT = flags.DEFINE_list("what", WHAT_DEFAULT, f"Rows to measure, some of {', '.join(WHAT)}.")
+_ENVS = flags.DEFINE_multi_string("envs", [""], "Environment variant, repeatable, e.g. \"XLA_FLAGS=--flag=1\".")
+_REPEATS = flags.DEFINE_integer("repeats", 4, "Timed calls per path in each child.")
+_ROUNDS = flags.DEFINE_integer("rounds", 1, "Children per environment variant, interleaved.")
+_CHILD = flags.DEFINE_bool("child", False, "Internal: run as a child process.")
+_CHANNEL = flags.DEFINE_integer("channel", 1, "Internal: the child's channel count.")
 LAYERS = {  # name -> (kind, side in, Cin, Cout); Cin / Cout of e1 / d4 come from --channels
     "e1": ("down", 96, None, 32), "e2": ("down", 48, 32, 64), "e3": ("down", 24, 64, 128), "e4": ("down", 12, 128, 256),
     "d1": ("up", 6, 256, 128), "d2": ("up", 12, 128, 64), "d3": ("up", 24, 64, 32), "d4": ("up", 48, 32, None),
@@ -63,7 +77,7 @@ LAYERS = {  # name -> (kind, side in, Cin, Cout); Cin / Cout of e1 / d4 come fro
 # ----------------------------------------------------------------------------- child: build and time
 
 
-def _child(args):
+def _child(batch: int, channel: int, paths, what, repeats: int):
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -72,16 +86,16 @@ def _child(args):
   from lfa_jax import networks as nets
 
   rng = np.random.default_rng(0)
-  b, c = args.batch, args.channel
+  b, c = batch, channel
   fns = []  # (row, path, fn, args)
 
   def add(row, path, fn, *fargs):
     fns.append((row, path, jax.jit(fn), fargs))
 
-  for path in args.paths:
+  for path in paths:
     impl, dt = path.split("-")
     dtype = jnp.float32 if dt == "f32" else jnp.bfloat16
-    if "layers" in args.what:
+    if "layers" in what:
       for name, (kind, side, cin, cout) in LAYERS.items():
         cin, cout = cin or c, cout or c
         x = jnp.asarray(rng.random((b, side, side, cin), np.float32))
@@ -92,7 +106,7 @@ def _child(args):
         argnums = (1,) if name == "e1" else (0, 1)
         add(name, path, jax.grad(lambda x, k, g, op=op, impl=impl, dtype=dtype: jnp.sum(op(x, k, impl, dtype) * g),
                                  argnums=argnums), x, k, g)
-    if {"vae", "rep", "enc_dec"} & set(args.what):
+    if {"vae", "rep", "enc_dec"} & set(what):
       spec = nets.NetSpec(obs_shape=(96, 96, c), action=nets.ActionSpec("discrete", 3), conv_impl=impl,
                           compute_dtype="float32" if dt == "f32" else "bfloat16")
       params = nets.init_from_spec(jax.random.PRNGKey(0), spec)
@@ -108,12 +122,12 @@ def _child(args):
         kl = -0.5 * jnp.sum(1 + logvar - mu ** 2 - jnp.exp(logvar), -1)
         return jnp.mean(bce + 0.5 * kl), mu
 
-      if "enc_dec" in args.what:
+      if "enc_dec" in what:
         add("encoder", path, jax.grad(lambda p, o: jnp.sum(nets.encode(p, o)[0] ** 2)), params, obs[0])
         add("decoder", path, jax.grad(lambda p, z: jnp.sum(nets.decode_logits(p, z) ** 2)), params, eps)
-      if "vae" in args.what:
+      if "vae" in what:
         add("vae", path, jax.grad(lambda p, o: vae_loss(p, o)[0]), params, obs[0])
-      if "rep" in args.what:
+      if "rep" in what:
         def rep_loss(p, o, o1, orr, a):
           loss, mu = vae_loss(p, o)
           target = jax.lax.stop_gradient(nets.encode(p, o1)[0])
@@ -127,7 +141,7 @@ def _child(args):
   times = {}
   for row, path, fn, fargs in fns:  # compile
     jax.block_until_ready(fn(*fargs))
-  for _ in range(args.repeats):
+  for _ in range(repeats):
     for row, path, fn, fargs in fns:
       tick = time.perf_counter()
       jax.block_until_ready(fn(*fargs))
@@ -146,31 +160,18 @@ def _env_of(variant):
   return env
 
 
-def main(argv=None):
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--batch", type=int, default=256)
-  parser.add_argument("--channels", type=int, nargs="+", default=[1])
-  parser.add_argument("--paths", nargs="+", default=PATHS_DEFAULT, help="impl-dtype, impl in flax/matmul/gemm, dtype f32/bf16")
-  parser.add_argument("--what", nargs="+", default=WHAT_DEFAULT, choices=["layers", "enc_dec", "vae", "rep"])
-  parser.add_argument("--envs", nargs="+", default=[""], help="environment variants, e.g. \"XLA_FLAGS=--flag=1\"")
-  parser.add_argument("--repeats", type=int, default=4, help="timed calls per path in each child")
-  parser.add_argument("--rounds", type=int, default=1, help="children per environment variant, interleaved")
-  parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-  parser.add_argument("--channel", type=int, default=1, help=argparse.SUPPRESS)
-  args = parser.parse_args(argv)
-  if args.child:
-    return _child(args)
-
-  print("command: python " + " ".join(shlex.quote(a) for a in [sys.argv[0]] + (argv or sys.argv[1:])))
+def compare(channels, batch: int, paths, what, envs, repeats: int, rounds: int) -> int:
+  """Runs the children and prints one table per channel count (module docstring)."""
+  print("command: python " + " ".join(shlex.quote(a) for a in sys.argv))
   from lfa_jax import hardware
   print("\n".join(hardware.header_lines()))
   import numpy as np
-  for c in args.channels:
+  for c in channels:
     times, loads = {}, []
-    for r in range(args.rounds):
-      for env in (args.envs if r % 2 == 0 else args.envs[::-1]):
-        cmd = [sys.executable, os.path.abspath(__file__), "--child", "--channel", str(c), "--batch", str(args.batch),
-               "--repeats", str(args.repeats), "--paths", *args.paths, "--what", *args.what]
+    for r in range(rounds):
+      for env in (envs if r % 2 == 0 else envs[::-1]):
+        cmd = [sys.executable, os.path.abspath(__file__), "--child", "--channel", str(c), "--batch", str(batch),
+               "--repeats", str(repeats), "--paths", ",".join(paths), "--what", ",".join(what)]
         proc = subprocess.run(cmd, env=_env_of(env), capture_output=True, text=True)
         lines = [l for l in proc.stdout.splitlines() if l.startswith("JSON ")]
         if proc.returncode or not lines:
@@ -180,13 +181,13 @@ def main(argv=None):
         loads.append(res["load"])
         for key, ts in res["times"].items():
           times.setdefault((env, key), []).extend(ts)
-    cols = [(env, path) for env in args.envs for path in args.paths]
+    cols = [(env, path) for env in envs for path in paths]
     rows = []
-    for key in [k for (e, k) in times if e == args.envs[0]]:
+    for key in [k for (e, k) in times if e == envs[0]]:
       row = key.split("|")[0]
       if row not in rows:
         rows.append(row)
-    print(f"\nC={c}, batch {args.batch}, {res['device']}, median ms over {args.rounds} x {args.repeats} calls "
+    print(f"\nC={c}, batch {batch}, {res['device']}, median ms over {rounds} x {repeats} calls "
           f"(ratio = first column / this one; min in brackets); load avg {np.mean(loads):.1f} on {os.cpu_count()} CPUs")
     for i, (env, path) in enumerate(cols):
       print(f"  [{i}] {path:12s} env: {env or '(default)'}")
@@ -205,5 +206,18 @@ def main(argv=None):
   return 0
 
 
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  unknown = [w for w in _WHAT.value if w not in WHAT]
+  if unknown:
+    raise ValueError(f"unknown row(s) {unknown} in --what; expected some of {', '.join(WHAT)}")
+  if _CHILD.value:
+    _child(_BATCH.value, _CHANNEL.value, _PATHS.value, _WHAT.value, _REPEATS.value)
+    return 0
+  return compare(cli.int_list(_CHANNELS), _BATCH.value, _PATHS.value, _WHAT.value, _ENVS.value, _REPEATS.value,
+                 _ROUNDS.value)
+
+
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -7,7 +7,7 @@
 
 The first lines name the CPU, its bf16-relevant flags, and say so when bf16 is not native
 (then the bf16 paths are emulated). With --plan it runs the run-length planner of
-bin/plan.py (`lfa_jax.plan`) for --config instead of the path table.
+bin/plan.py (`lfa_jax.bench.print_plan`) for --config instead of the path table.
 
 Prints ms per `representation_update` (batch 256 replay pairs + `--policy_batch`
 rollout samples for the policy term) per path with the ratio to the naive flax
@@ -18,13 +18,14 @@ rep_every / 2048 + act_ms(8) * rep_every / 8) * 1000.
 Timings are medians over repeats after one warm-up call (compile excluded).
 """
 
-import argparse
 import sys
 import time
 
 import jax
 import numpy as np
+from absl import app, flags
 
+from lfa_jax import bench, cli
 from lfa_jax import config as config_lib
 from lfa_jax import hardware
 from lfa_jax import learner as learner_lib
@@ -38,6 +39,17 @@ PATHS = {  # name -> (conv_impl, compute_dtype)
     "gemm-f32": ("gemm", "float32"),
     "gemm-bf16": ("gemm", "bfloat16"),
 }
+
+_CHANNELS = flags.DEFINE_list("channels", ["1", "3"], "Observation channels to measure.")
+_PATHS = flags.DEFINE_list("paths", list(PATHS), f"Implementation paths, of {', '.join(PATHS)}.")
+_POLICY_BATCH = flags.DEFINE_integer("policy_batch", 256, "Rollout samples of the policy term.")
+_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed calls per measurement (median), after a warm-up.")
+_REP_EVERY = flags.DEFINE_integer("rep_every", 100, "Env steps per representation update, for the ceiling.")
+_PLAN = flags.DEFINE_bool("plan", False, "Plan --config's run on this machine (bin/plan.py) instead.")
+_CONFIG = cli.define_config_flag(required=False)
+_SET = flags.DEFINE_multi_string("set", [], "--plan: config override KEY=VALUE, repeatable.")
+_NO_ENVS = flags.DEFINE_bool("no_envs", False, "--plan: skip the env measurements.")
+_EVAL_LEN = flags.DEFINE_float("eval_len", None, "--plan: agent steps per evaluation episode.")
 
 
 def _median_ms(fn, repeats):
@@ -72,24 +84,8 @@ def _batches(channels, policy_batch, rng, d=32):
   return rep, pol
 
 
-def main(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--channels", default="1,3")
-  p.add_argument("--paths", default=",".join(PATHS))
-  p.add_argument("--policy_batch", type=int, default=256)
-  p.add_argument("--repeats", type=int, default=3)
-  p.add_argument("--rep_every", type=int, default=100)
-  p.add_argument("--plan", action="store_true", help="plan --config's run on this machine (bin/plan.py)")
-  plan_args = p.add_argument_group("--plan")
-  plan_args.add_argument("--config", default="configs/takecover_cpu.py")
-  plan_args.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
-  plan_args.add_argument("--no_envs", action="store_true", help="skip the env measurements")
-  plan_args.add_argument("--eval_len", type=float, default=None, help="agent steps per evaluation episode")
-  a = p.parse_args(argv)
-  if a.plan:
-    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
-    import plan as plan_cli  # bin/plan.py
-    return plan_cli.run(a)
+def measure(channels, paths, policy_batch: int, repeats: int, rep_every: int) -> None:
+  """Prints the path table, PPO and acting times and the compute-bound ceiling (module docstring)."""
   print("command: python " + " ".join(sys.argv))
   for line in hardware.header_lines():
     print(line)
@@ -98,17 +94,17 @@ def main(argv=None):
   rows = []
   act_ms = {}
   ppo_ms = None
-  for c in [int(x) for x in a.channels.split(",")]:
-    rep, pol = _batches(c, a.policy_batch, rng)
-    for path in a.paths.split(","):
-      cfg, learner, state = _setup(c, path, a.policy_batch)
+  for c in channels:
+    rep, pol = _batches(c, policy_batch, rng)
+    for path in paths:
+      cfg, learner, state = _setup(c, path, policy_batch)
       box = {"s": state}
 
       def rep_step():
         box["s"], m = learner.representation_update(box["s"], rep, pol)
         jax.block_until_ready(m)
 
-      ms = _median_ms(rep_step, a.repeats)
+      ms = _median_ms(rep_step, repeats)
       rows.append((c, path, ms))
       print(f"  C={c} {path:12s} representation_update {ms:9.1f} ms", flush=True)
       if c == 1 and path != "flax-f32" and (path, 1) not in act_ms:
@@ -120,7 +116,7 @@ def main(argv=None):
           key = jax.random.PRNGKey(0)
           act_ms[(path, b)] = _median_ms(
               lambda: jax.block_until_ready(learner.act(params, obs, prev_mu, prev_a, first, np.float32(0.1), key)),
-              max(a.repeats, 20))
+              max(repeats, 20))
         if ppo_ms is None:
           T, N = 256, 8
           ro = learner_lib.Rollout(
@@ -133,9 +129,9 @@ def main(argv=None):
             box["s"], m, _ = learner.ppo_update(box["s"], ro)
             jax.block_until_ready(m)
 
-          ppo_ms = _median_ms(ppo_step, a.repeats)
+          ppo_ms = _median_ms(ppo_step, repeats)
   print()
-  print(f"representation_update, batch 256 + policy batch {a.policy_batch}, 96x96xC (median of {a.repeats}):")
+  print(f"representation_update, batch 256 + policy batch {policy_batch}, 96x96xC (median of {repeats}):")
   print(f"{'C':>2} {'path':12s} {'ms':>9} {'x faster than flax-f32':>24}")
   for c, path, ms in rows:
     base = next((m for cc, pp, m in rows if cc == c and pp == "flax-f32"), None)
@@ -146,12 +142,26 @@ def main(argv=None):
   for (path, b), ms in sorted(act_ms.items()):
     print(f"act ({path}), batch {b}: {ms:.2f} ms")
   if ppo_ms is not None and act_ms:
-    print(f"\ncompute-bound ceiling at one representation update every {a.rep_every} env steps:")
+    print(f"\ncompute-bound ceiling at one representation update every {rep_every} env steps:")
     for c, path, ms in rows:
       act8 = act_ms.get((path, 8), next(iter(act_ms.values())))
-      per = ms + ppo_ms * a.rep_every / 2048 + act8 * a.rep_every / 8
-      print(f"  C={c} {path:12s} {a.rep_every / per * 1000:8.1f} env steps/s")
+      per = ms + ppo_ms * rep_every / 2048 + act8 * rep_every / 8
+      print(f"  C={c} {path:12s} {rep_every / per * 1000:8.1f} env steps/s")
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if _PLAN.value:
+    bench.print_plan(_CONFIG.value, cli.config_file(), _SET.value, _REPEATS.value, not _NO_ENVS.value,
+                     _EVAL_LEN.value)
+    return 0
+  unknown = [p for p in _PATHS.value if p not in PATHS]
+  if unknown:
+    raise ValueError(f"unknown path(s) {unknown} in --paths; expected some of {', '.join(PATHS)}")
+  measure(cli.int_list(_CHANNELS), _PATHS.value, _POLICY_BATCH.value, _REPEATS.value, _REP_EVERY.value)
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  cli.run(main)

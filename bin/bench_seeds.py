@@ -26,8 +26,6 @@ learner their updates. Goals (issue 6): N seeds in one process <= 0.9x N separat
 CPU; < 2x one seed on a GPU.
 """
 
-import argparse
-import ast
 import json
 import os
 import subprocess
@@ -35,31 +33,33 @@ import sys
 import time
 from pathlib import Path
 
+from absl import app, flags
+
+from lfa_jax import cli
 
 HERE = Path(__file__).resolve()
 
+_CONFIG = cli.define_config_flag(required=False)
+_SEEDS = flags.DEFINE_list("seeds", ["0", "42", "123", "456", "789"], "Seeds of every setting.")
+_STEPS = flags.DEFINE_integer("steps", 20_000, "Env steps per seed (train.total_steps).")
+_SET = flags.DEFINE_multi_string("set", [], "Config override KEY=VALUE, repeatable (as --config.KEY=VALUE).")
+_EXECS = flags.DEFINE_list("execs", ["vmap", "map", "loop"], "seed_exec choices to measure.")
+_NO_SEPARATE = flags.DEFINE_bool("no_separate", False, "Skip the separate-process runs (and 1 seed alone).")
+_WORKDIR = flags.DEFINE_string("workdir", "/tmp/lfa_bench_seeds", "Parent folder of the runs' workdirs.")
+_OUT = flags.DEFINE_string("out", None, "Also write the results as JSON here.")
+_CHILD = flags.DEFINE_string("child", None, "Internal: run as a child process of this kind (multi, single).")
+_CHILD_WORKDIR = flags.DEFINE_string("child_workdir", None, "Internal: the child's workdir.")
+_CHILD_EXEC = flags.DEFINE_string("child_exec", "loop", "Internal: the child's seed_exec.")
 
-def _parse_value(text: str):
-  try:
-    return ast.literal_eval(text)
-  except (ValueError, SyntaxError):
-    return text
 
-
-def make_config(path: str, steps: int, overrides):
-  from lfa_jax import config as config_lib
-  c = config_lib.load_config_file(path)
+def make_config(config, steps: int, overrides):
+  """`config` at `steps` env steps per seed, without tensorboard or periodic checkpoints, with the `overrides`."""
+  from lfa_jax import plan
+  c = config.copy_and_resolve_references()
   c.train.total_steps = int(steps)
   c.log.tensorboard = False
   c.log.checkpoint_every = 10 ** 12  # checkpoints at stage ends and the final evaluation only
-  for item in overrides:
-    key, _, value = item.partition("=")
-    node = c
-    *groups, leaf = key.split(".")
-    for g in groups:
-      node = node[g]
-    node[leaf] = _parse_value(value)
-  return config_lib.validate(c)
+  return plan.apply_overrides(c, list(overrides))
 
 
 # ----------------------------------------------------------------------------- child processes
@@ -110,34 +110,31 @@ def _split(metric_dirs, shared_learner: bool) -> dict:
   return out
 
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", default="configs/takecover_cpu.py")
-  p.add_argument("--seeds", default="0,42,123,456,789")
-  p.add_argument("--steps", type=int, default=20_000, help="env steps per seed (train.total_steps)")
-  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
-  p.add_argument("--execs", default="vmap,map,loop", help="seed_exec choices to measure")
-  p.add_argument("--no_separate", action="store_true", help="skip the separate-process runs (and 1 seed alone)")
-  p.add_argument("--workdir", default="/tmp/lfa_bench_seeds")
-  p.add_argument("--out", default=None, help="also write the results as JSON here")
-  p.add_argument("--child", default=None, help=argparse.SUPPRESS)
-  p.add_argument("--child_workdir", default=None, help=argparse.SUPPRESS)
-  p.add_argument("--child_exec", default="loop", help=argparse.SUPPRESS)
-  a = p.parse_args(argv)
+def main(argv) -> int:
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   from lfa_jax import multiseed
-  seeds = multiseed.check_seeds(a.seeds.split(","))
-  if a.child:
-    child(a.child, a.child_workdir, seeds, a.child_exec)
+  seeds = multiseed.check_seeds(_SEEDS.value)
+  if _CHILD.value:
+    child(_CHILD.value, _CHILD_WORKDIR.value, seeds, _CHILD_EXEC.value)
     return 0
-  execs = [e for e in a.execs.split(",") if e]
+  return measure(_CONFIG.value, cli.config_file(), seeds, _STEPS.value, _SET.value, _EXECS.value,
+                 not _NO_SEPARATE.value, _WORKDIR.value, _OUT.value)
+
+
+def measure(base, config_name: str, seeds, steps: int, overrides, execs, separate: bool, workdir: str,
+            out) -> int:
+  """Runs every setting in a child process and prints the table (module docstring); `out` gets it as JSON."""
+  from lfa_jax import multiseed
+  execs = [e for e in execs if e]
   for e in execs:
     multiseed.resolve_seed_exec(e)
-  config = make_config(a.config, a.steps, a.set)
-  root = Path(a.workdir) / time.strftime("%Y%m%d-%H%M%S")
+  config = make_config(base, steps, overrides)
+  root = Path(workdir) / time.strftime("%Y%m%d-%H%M%S")
   import jax
   from lfa_jax import hardware
   print("\n".join(hardware.header_lines()))
-  print(f"config {a.config} ({config.env_name}, {config.algo if config.algo != 'lfa' else config.variant}), {a.steps} steps per seed, seeds {seeds}, "
+  print(f"config {config_name} ({config.env_name}, {config.algo if config.algo != 'lfa' else config.variant}), {steps} steps per seed, seeds {seeds}, "
         f"backend {jax.default_backend()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; workdirs {root}",
         flush=True)
   n = len(seeds)
@@ -145,22 +142,22 @@ def main(argv=None) -> int:
   for e in execs:
     wd = root / f"multi_{e}"
     wall = _run_child("multi", wd, config, seeds, e)
-    rows[f"{n} seeds, one process, {e}"] = {"wall_s": wall, "seed_steps": a.steps,
+    rows[f"{n} seeds, one process, {e}"] = {"wall_s": wall, "seed_steps": steps,
                                           **_split([wd / f"seed_{s}" for s in seeds], True)}
     print(f"  {n} seeds {e}: {wall:.1f} s", flush=True)
-  if not a.no_separate:
+  if separate:
     walls, splits = [], []
     for s in seeds:
       wd = root / f"single_{s}"
       walls.append(_run_child("single", wd, config, [s]))
       splits.append(_split([wd], False))
       print(f"  seed {s} alone: {walls[-1]:.1f} s", flush=True)
-    rows["1 seed alone"] = {"wall_s": walls[0], "seed_steps": a.steps, **splits[0]}
-    rows[f"{n} seeds, separate processes"] = {"wall_s": float(sum(walls)), "seed_steps": a.steps,
+    rows["1 seed alone"] = {"wall_s": walls[0], "seed_steps": steps, **splits[0]}
+    rows[f"{n} seeds, separate processes"] = {"wall_s": float(sum(walls)), "seed_steps": steps,
                                               **{k: sum(sp[k] for sp in splits) for k in splits[0]}}
   sep = rows.get(f"{n} seeds, separate processes", {}).get("wall_s")
   one = rows.get("1 seed alone", {}).get("wall_s")
-  print(f"\nwall-clock per 10,000 env steps of every seed ({a.steps} steps per seed, compiles included)")
+  print(f"\nwall-clock per 10,000 env steps of every seed ({steps} steps per seed, compiles included)")
   print(f"{'setting':34s} {'wall s':>8s} {'s/10k':>8s} {'/separate':>9s} {'/1 seed':>8s} "
         f"{'env':>6s} {'actor':>6s} {'learner':>7s} {'other':>6s}")
   for name, r in rows.items():
@@ -172,12 +169,12 @@ def main(argv=None) -> int:
     ratio = lambda x: f"{x:.2f}x" if x else "-"
     print(f"{name:34s} {r['wall_s']:8.1f} {per10k:8.1f} {ratio(r['vs_separate']):>9s} {ratio(r['vs_one_seed']):>8s} "
           f"{pct(r['env'])} {pct(r['actor'])} {pct(r['learner']):>7s} {pct(other)}")
-  if a.out:
-    Path(a.out).write_text(json.dumps({"config": a.config, "steps": a.steps, "seeds": seeds, "overrides": a.set,
+  if out:
+    Path(out).write_text(json.dumps({"config": config_name, "steps": steps, "seeds": seeds, "overrides": list(overrides),
                                        "backend": jax.default_backend(), "machine": hardware.describe(),
                                        "rows": rows}, indent=2))
   return 0
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

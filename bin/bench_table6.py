@@ -36,7 +36,6 @@ Configs are configs/{env}.py and configs/{env}_{algo}.py; every size flag overri
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
@@ -45,6 +44,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from absl import app, flags
+
+from lfa_jax import cli
 
 ALGOS = ("lfa", "ppo_stack", "sac_stack")
 ENVS = ("takecover", "carracing")
@@ -55,35 +58,39 @@ SMOKE = {  # tiny sizes: the numbers mean nothing, the plumbing runs in minutes
     "rep_every": 16, "repeats": 5, "eval_episodes": 1,
 }
 
+_ENVS = flags.DEFINE_string("envs", ",".join(ENVS), "Comma-separated environments.")
+_ALGOS = flags.DEFINE_string("algos", ",".join(ALGOS), "Comma-separated algorithms.")
+_RETURNS = flags.DEFINE_string("returns", "", "env/algo=workdir,... finished runs (or bin/ablate.py variant "
+                               "folders) to read the return from.")
+_OUT = flags.DEFINE_string("out", None, "Also write the rows as JSON here.")
+_ROWS = flags.DEFINE_string("rows", None, "Measure nothing: print the table of rows saved by --out, with the "
+                            "returns re-read from --returns.")
+_CHILD = flags.DEFINE_string("child", None, "Internal: measure this env/algo cell inside a child process.")
+# What a cell's child process gets from the parent's command line (None / False: not given).
+_CELL = {
+    "smoke": flags.DEFINE_bool("smoke", False, "Tiny sizes (see SMOKE); explicit flags still override."),
+    "cpu_configs": flags.DEFINE_bool("cpu_configs", False, "Use the cpu-budget configs (<env>_cpu)."),
+    "train_steps": flags.DEFINE_integer("train_steps", None, "Env steps of the timed run (default 5 rollouts)."),
+    "repeats": flags.DEFINE_integer("repeats", None, "Acting calls timed per batch size (default 50)."),
+    **{name: flags.DEFINE_integer(name, None, f"Override of the config's {name}.")
+       for name in ("image_size", "latent_dim", "hidden", "num_envs", "rollout_len", "ppo_epochs", "minibatch",
+                    "replay_capacity", "sac_batch", "learning_starts", "pretrain_steps", "pretrain_epochs",
+                    "rep_batch", "policy_batch", "rep_every", "eval_episodes", "env_workers")},
+    "channels": flags.DEFINE_string("channels", None, "Comma-separated conv filters, e.g. 32,64,128,256."),
+    "conv_impl": flags.DEFINE_string("conv_impl", None, "Override of net.conv_impl."),
+    "compute_dtype": flags.DEFINE_string("compute_dtype", None, "Override of net.compute_dtype."),
+}
 
-def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--envs", default=",".join(ENVS))
-  p.add_argument("--algos", default=",".join(ALGOS))
-  p.add_argument("--smoke", action="store_true", help="tiny sizes (see SMOKE); explicit flags still override")
-  p.add_argument("--cpu_configs", action="store_true", help="use configs/*_cpu.py variants")
-  p.add_argument("--train_steps", type=int, default=None, help="env steps of the timed run (default 5 rollouts)")
-  p.add_argument("--repeats", type=int, default=None, help="acting calls timed per batch size (default 50)")
-  for name in ("image_size", "latent_dim", "hidden", "num_envs", "rollout_len", "ppo_epochs", "minibatch",
-               "replay_capacity", "sac_batch", "learning_starts", "pretrain_steps", "pretrain_epochs", "rep_batch",
-               "policy_batch", "rep_every", "eval_episodes", "env_workers"):
-    p.add_argument(f"--{name}", type=int, default=None)
-  p.add_argument("--channels", default=None, help="comma-separated conv filters, e.g. 32,64,128,256")
-  p.add_argument("--conv_impl", default=None)
-  p.add_argument("--compute_dtype", default=None)
-  p.add_argument("--returns", default="", help="env/algo=workdir,... finished runs (or bin/ablate.py variant "
-                 "folders) to read the return from")
-  p.add_argument("--out", default=None, help="also write the rows as JSON here")
-  p.add_argument("--rows", default=None, help="measure nothing: print the table of rows saved by --out, with the "
-                 "returns re-read from --returns")
-  p.add_argument("--child", default=None, help=argparse.SUPPRESS)  # env/algo, run inside a child process
-  return p
+
+def _cell_args() -> dict:
+  """The cell flags given: name -> value."""
+  return {k: h.value for k, h in _CELL.items() if h.value is not None and h.value is not False}
 
 
-def _sizes(args) -> dict:
-  sizes = dict(SMOKE) if args.smoke else {}
-  for k, v in vars(args).items():
-    if v is not None and k in SMOKE | {"conv_impl": 0, "compute_dtype": 0, "env_workers": 0}:
+def _sizes(args: dict) -> dict:
+  sizes = dict(SMOKE) if args.get("smoke") else {}
+  for k, v in args.items():
+    if k in SMOKE | {"conv_impl": 0, "compute_dtype": 0, "env_workers": 0}:
       sizes[k] = v
   return sizes
 
@@ -226,13 +233,13 @@ def _train_rate(config, algo: str, train_steps: int, sizes: dict) -> dict:
   return out
 
 
-def _child(args) -> None:
+def _child(cell: str, args: dict) -> None:
   import jax
 
   from lfa_jax import hardware
-  env, algo = args.child.split("/")
+  env, algo = cell.split("/")
   sizes = _sizes(args)
-  config = _config(env, algo, sizes, args.cpu_configs)
+  config = _config(env, algo, sizes, bool(args.get("cpu_configs")))
   repeats = int(sizes.get("repeats", 50))
   timed, counts, replay_bytes = _act_timer(config, algo)
   n = int(config.train.num_envs)
@@ -337,31 +344,26 @@ def _ratios(rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
-def main() -> int:
-  args = _parser().parse_args()
-  if args.child:
-    _child(args)
-    return 0
-  returns = {}
-  for item in filter(None, args.returns.split(",")):
+def table(envs: str, algos: str, cell_args: dict, returns: str, saved_rows, out) -> int:
+  """Measures every env/algo cell in a child process of its own (or reads `saved_rows`) and prints Table 6."""
+  returns_of = {}
+  for item in filter(None, returns.split(",")):
     cell, path = item.split("=", 1)
-    returns[cell] = path
+    returns_of[cell] = path
   forwarded = []
-  for k, v in vars(args).items():
-    if k in ("out", "returns", "child", "envs", "algos", "rows") or v is None or v is False:
-      continue
+  for k, v in cell_args.items():
     forwarded += [f"--{k}"] if v is True else [f"--{k}", str(v)]
   rows = []
-  if args.rows:
-    rows = json.loads(Path(args.rows).read_text())
+  if saved_rows:
+    rows = json.loads(Path(saved_rows).read_text())
     for row in rows:
-      path = returns.get(f"{row['env']}/{row['algo']}")
+      path = returns_of.get(f"{row['env']}/{row['algo']}")
       if path:
         row["return"] = _read_return(path) if Path(path).exists() else None
-  for env in args.envs.split(",") if not args.rows else ():
-    for algo in args.algos.split(","):
+  for env in envs.split(",") if not saved_rows else ():
+    for algo in algos.split(","):
       if algo not in ALGOS or env not in ENVS:
-        raise SystemExit(f"unknown cell {env}/{algo}; envs {ENVS}, algos {ALGOS}")
+        raise ValueError(f"unknown cell {env}/{algo}; envs {ENVS}, algos {ALGOS}")
       cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{env}/{algo}", *forwarded]
       tick = time.perf_counter()
       proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -370,7 +372,7 @@ def main() -> int:
         print(f"{env}/{algo}: child failed (rc {proc.returncode})\n{proc.stderr[-3000:]}", file=sys.stderr)
         continue
       row = json.loads(row_lines[-1][4:])
-      path = returns.get(f"{env}/{algo}")
+      path = returns_of.get(f"{env}/{algo}")
       row["return"] = _read_return(path) if path and Path(path).exists() else None
       rows.append(row)
       print(f"[{env}/{algo} measured in {time.perf_counter() - tick:.0f} s]", file=sys.stderr, flush=True)
@@ -378,17 +380,26 @@ def main() -> int:
     return 1
   backend = rows[0]["backend"]
   print(f"measured on: {rows[0].get('machine', '(machine not recorded)')}")
-  print(f"Table 6 ({'SMOKE SIZES: numbers are meaningless' if args.smoke else 'configured sizes'}; backend {backend}; "
+  print(f"Table 6 ({'SMOKE SIZES: numbers are meaningless' if cell_args.get('smoke') else 'configured sizes'}; backend {backend}; "
         f"load average {os.getloadavg()[0]:.2f})")
   print(_table(rows))
   print("* train s/100k is EXTRAPOLATED from a short run "
         f"({', '.join(str(r.get('timed_steps', 0)) for r in rows)} timed steps per cell), envs included; "
         "'(+Stage 1)' adds LFA's pre-training, extrapolated from one short epoch (after a compiling one) and amortised over total_steps.")
   print(_ratios(rows))
-  if args.out:
-    Path(args.out).write_text(json.dumps(rows, indent=2))
+  if out:
+    Path(out).write_text(json.dumps(rows, indent=2))
   return 0
 
 
+def main(argv) -> int:
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if _CHILD.value:
+    _child(_CHILD.value, _cell_args())
+    return 0
+  return table(_ENVS.value, _ALGOS.value, _cell_args(), _RETURNS.value, _ROWS.value, _OUT.value)
+
+
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

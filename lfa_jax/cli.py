@@ -10,10 +10,10 @@
 Either way the process exits 2, without orbax's "Event loop is closed" noise at shutdown.
 Set LFA_TRACEBACK=1 to get the full traceback of an error from `main` instead. `--help` exits 0.
 
-Flags are absl's. The flags several scripts share are defined here, once: `define_config_flag`
-(the experiment config, `--config` with its `--config.key=value` overrides) and `int_list`
-(a comma-separated integer flag's values). Flags defined through these functions belong to
-the script that calls them, so its `--help` lists them.
+Flags are absl's. `define_config_flag` is the one definition of `--config` (the experiment
+config, with its `--config.key=value` overrides) for every script that takes one; the flag
+belongs to the script that calls it, so its `--help` lists it. `int_list` reads a
+comma-separated integer flag, `call` is `run`'s error handling for a function called in-process.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from pathlib import Path
 from typing import Optional
 
 from absl import app, flags
@@ -39,7 +38,6 @@ USER_ERRORS = (CheckpointError, ValueError, KeyError, TypeError, FileNotFoundErr
                PermissionError, NotImplementedError)
 
 
-ROOT = Path(__file__).resolve().parents[1]
 # The experiment of the scripts whose --config is optional (plan, rep_levers, bench_learner, bench_seeds).
 DEFAULT_CONFIG = "configs/experiment.py:takecover,cpu"
 HELP_FLAGS = ("help", "helpshort", "helpfull", "helpxml", "?")
@@ -50,20 +48,12 @@ def define_config_flag(required: bool = True, help_string: Optional[str] = None,
   """The `--config` flag: an experiment config, with `--config.key=value` overrides; `.value` is the ConfigDict.
 
   Every script that takes an experiment config defines it through this function, so what
-  `--config` accepts is decided here: `lfa_jax.config.config_flag` (config files, preset specs,
-  old config names; see `lfa_jax.config.load_config_file`), else ml_collections' config file flag.
+  `--config` accepts is decided here: what `lfa_jax.config.config_flag` takes (preset specs,
+  config files with an optional `:arg`, old config names; see `lfa_jax.config.load_config_file`).
   Required by default; otherwise it defaults to DEFAULT_CONFIG. `config_file()` is the text given.
   """
-  default = None if required else DEFAULT_CONFIG
-  define = getattr(config_lib, "config_flag", None)
-  if define is not None:
-    holder = define("config", default, **({"help_string": help_string} if help_string else {}),
-                    lock_config=lock_config)
-  else:
-    if default and not Path(default.partition(":")[0]).exists():
-      default = str(ROOT / default)
-    holder = config_flags.DEFINE_config_file("config", default, help_string or "Experiment config file.",
-                                             lock_config=lock_config)
+  holder = config_lib.config_flag("config", None if required else DEFAULT_CONFIG, lock_config=lock_config,
+                                  **({"help_string": help_string} if help_string else {}))
   flags.declare_key_flag("config")  # listed in the calling script's --help
   if required:
     flags.mark_flag_as_required("config")
