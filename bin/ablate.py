@@ -12,11 +12,10 @@ A variant is one of LFA's (joint, nodp, rnn_pred, fixedrep) or a frame-stack bas
 through `lfa_jax.config.baseline_config` (same env, seeds, budget and evaluation, a 4-frame
 stack, no Stage 1), so every row of a table shares the overrides given here.
 
-Variants run one after another; the seeds of a variant train together (`lfa_jax.multiseed`),
-with the seed axis run as `--seed_exec` (default: the config's train.seed_exec, 'auto' = loop
-on CPU, vmap on a GPU; with vmap or map a baseline's seeds step in lockstep and share one update over the seed axis, see
-`lfa_jax.baselines.train_seeds`). Each variant has its own workdir `<workdir>/<variant>/` with
-`seed_<s>/metrics.jsonl` per seed and `summary.json` (its wall-clock). Running the same
+Variants run one after another; the seeds of a variant train together in one training loop
+(`lfa_jax.run.loop`), with the seed axis run as `--seed_exec` (default: the config's
+train.seed_exec, 'auto' = loop on CPU, vmap on a GPU). Each variant has its own workdir
+`<workdir>/<variant>/` with `seed_<s>/metrics.jsonl` per seed and `summary.json` (its wall-clock). Running the same
 command again resumes: finished variants are skipped, an interrupted one continues from its
 latest checkpoint. Config overrides apply to every variant: `--config.train.total_steps=50000`.
 The orchestration is `lfa_jax.ablate`.

@@ -11,8 +11,8 @@
 One run measures, each in a fresh child process (the parent times it, so process start,
 imports and XLA compiles are included, as a user pays them):
 
-  * N seeds in one process (`lfa_jax.multiseed`) under each --execs choice;
-  * N seeds run one after another as separate single-seed processes (`lfa_jax.trainer`);
+  * N seeds in one training loop (`lfa_jax.run.loop`, a leading seed axis) under each --execs choice;
+  * N seeds run one after another as separate single-seed processes;
   * 1 seed alone: the first of those separate runs.
 
 Every run trains --steps env steps per seed (train.total_steps; Stage 1 included) and
@@ -66,19 +66,10 @@ def make_config(config, steps: int, overrides):
 
 
 def child(kind: str, workdir: str, seeds, seed_exec: str) -> None:
-  from lfa_jax import baselines
   from lfa_jax import checkpoint as ckpt_lib
-  from lfa_jax import multiseed, trainer
+  from lfa_jax.run import loop
   config = ckpt_lib.load_config(Path(workdir) / "base")
-  if config.get("algo", "lfa") != "lfa":  # a frame-stack baseline: lockstep seeds or a loop
-    if kind == "single":
-      baselines.train(multiseed.seed_config(config, seeds[0]), workdir, progress=False)
-    else:
-      baselines.train_seeds(config, seeds, workdir, progress=False, seed_exec=seed_exec)
-  elif kind == "single":
-    trainer.train(multiseed.seed_config(config, seeds[0]), workdir, progress=False)
-  else:
-    multiseed.train(config, seeds, workdir, progress=False, seed_exec=seed_exec)
+  loop.train(config, workdir, seeds[:1] if kind == "single" else seeds, progress=False, seed_exec=seed_exec)
 
 
 def _run_child(kind: str, workdir: Path, config, seeds, seed_exec: str = "loop") -> float:
@@ -113,8 +104,8 @@ def _split(metric_dirs, shared_learner: bool) -> dict:
 def main(argv) -> int:
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  from lfa_jax import multiseed
-  seeds = multiseed.check_seeds(_SEEDS.value)
+  from lfa_jax.run import seeds as seeds_lib
+  seeds = seeds_lib.check_seeds(_SEEDS.value)
   if _CHILD.value:
     child(_CHILD.value, _CHILD_WORKDIR.value, seeds, _CHILD_EXEC.value)
     return 0
@@ -125,10 +116,10 @@ def main(argv) -> int:
 def measure(base, config_name: str, seeds, steps: int, overrides, execs, separate: bool, workdir: str,
             out) -> int:
   """Runs every setting in a child process and prints the table (module docstring); `out` gets it as JSON."""
-  from lfa_jax import multiseed
+  from lfa_jax.run import seeds as seeds_lib
   execs = [e for e in execs if e]
   for e in execs:
-    multiseed.resolve_seed_exec(e)
+    seeds_lib.resolve_seed_exec(e)
   config = make_config(base, steps, overrides)
   root = Path(workdir) / time.strftime("%Y%m%d-%H%M%S")
   import jax

@@ -125,10 +125,11 @@ def _act_timer(config, algo: str):
   import jax
   import jax.numpy as jnp
   import numpy as np
-  from lfa_jax import learner as learner_lib, networks as nets, trainer
+  from lfa_jax import envs as envs_lib, learner as learner_lib, networks as nets
+  from lfa_jax.agents import lfa
   from lfa_jax.baselines import common, framestack
 
-  env = trainer.make_env_fn(config)(0)
+  env = envs_lib.make_env_fn(config)(0)
   space, frame_shape = env.action_space, tuple(env.observation_space.shape)
   env.close()
   spec = nets.ActionSpec.from_space(space)
@@ -137,7 +138,7 @@ def _act_timer(config, algo: str):
   rollout, k = int(config.train.num_envs) * int(config.train.rollout_len), int(config.env.frame_stack)
   key = jax.random.PRNGKey(0)
   if algo == "lfa":
-    state = trainer.build(config, space)
+    state = lfa.build(config, space)
     params = state.params
     counts = nets.param_counts(params)
     act = learner_lib.make_act_fn(False)
@@ -184,7 +185,7 @@ def _act_timer(config, algo: str):
 
 def _train_rate(config, algo: str, train_steps: int, sizes: dict) -> dict:
   """Seconds per 100k steps of a short real run (EXTRAPOLATED), from its metrics.jsonl."""
-  from lfa_jax import baselines, metrics, trainer
+  from lfa_jax.run import layout, loop
   t = config.train
   rollout = int(t.num_envs) * int(t.rollout_len)
   full_pretrain_steps, full_epochs, full_total = int(t.pretrain_steps), int(t.pretrain_epochs), int(t.total_steps)
@@ -199,9 +200,9 @@ def _train_rate(config, algo: str, train_steps: int, sizes: dict) -> dict:
       config.train.pretrain_epochs = 2  # the first epoch compiles; the second is timed
       config.train.total_steps = bench_pretrain + train_steps
       tick = time.perf_counter()
-      trainer.train(config, wd, progress=False)
+      loop.train(config, wd, progress=False)
       out["run_s"] = time.perf_counter() - tick
-      recs = metrics.read_metrics(wd)
+      recs = layout.read_metrics(wd)
       joint = [r for r in recs if "ppo/loss" in r and "steps_per_s" in r]
       epoch_s = [r["pretrain/epoch_s"] for r in recs if "pretrain/epoch_s" in r]
       if epoch_s:
@@ -214,9 +215,9 @@ def _train_rate(config, algo: str, train_steps: int, sizes: dict) -> dict:
         config.sac.learning_starts = int(sizes.get("learning_starts", min(int(config.sac.learning_starts), rollout)))
       config.train.total_steps = train_steps
       tick = time.perf_counter()
-      baselines.train(config, wd, progress=False)
+      loop.train(config, wd, progress=False)
       out["run_s"] = time.perf_counter() - tick
-      recs = metrics.read_metrics(wd)
+      recs = layout.read_metrics(wd)
       joint = [r for r in recs if "steps_per_s" in r]
       if algo == "sac_stack":
         joint = [r for r in joint if r.get("sac/updates", 0) > 0]

@@ -1,9 +1,10 @@
 #!/usr/bin/env python
-"""Train (or resume) an LFA agent.
+"""Train (or resume) an agent: LFA or a frame-stack baseline (config.algo), over one seed or several.
 
-  python bin/train.py --config configs/takecover_cpu.py --workdir runs/takecover
-  python bin/train.py --config configs/smoke.py --workdir runs/smoke --config.seed=42
-  python bin/train.py --config configs/takecover_ppo_stack.py --workdir runs/takecover_ppo_stack
+  python bin/train.py --config configs/experiment.py:takecover,cpu --workdir runs/takecover
+  python bin/train.py --config configs/experiment.py:smoke --workdir runs/smoke --config.seed=42
+  python bin/train.py --config configs/experiment.py:takecover,ppo_stack --workdir runs/takecover_ppo_stack
+  python bin/train.py --config configs/experiment.py:smoke --workdir runs/smoke5 --seeds 0,42,123,456,789
 
 Running again with the same workdir resumes from its latest intact checkpoint. A mistake
 (a config value out of range, an unknown config key, an unusable workdir) is one
@@ -12,22 +13,23 @@ Running again with the same workdir resumes from its latest intact checkpoint. A
 
 from absl import app, flags, logging
 
-from lfa_jax import cli, trainer
+from lfa_jax import cli
+from lfa_jax.run import loop
 
 _CONFIG = cli.define_config_flag()
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints, logs and the resolved config go.", required=True)
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
+_SEEDS = flags.DEFINE_list("seeds", None, "Seeds trained together in lockstep (default: config.seed alone).")
+_SEED_EXEC = flags.DEFINE_enum("seed_exec", None, ["auto", "vmap", "map", "loop"],
+                               "How updates run over the seeds (default: config.train.seed_exec).")
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   logging.set_verbosity(logging.INFO)
-  if _CONFIG.value.get("algo", "lfa") != "lfa":  # frame-stack baselines: configs/*_{ppo,sac}_stack.py
-    from lfa_jax import baselines
-    summary = baselines.train(_CONFIG.value, _WORKDIR.value, progress=_PROGRESS.value)
-  else:
-    summary = trainer.train(_CONFIG.value, _WORKDIR.value, progress=_PROGRESS.value)
+  summary = loop.train(_CONFIG.value, _WORKDIR.value, seeds=cli.int_list(_SEEDS), progress=_PROGRESS.value,
+                       seed_exec=_SEED_EXEC.value)
   print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()})
 
 

@@ -5,12 +5,11 @@ A variant is one of LFA's (joint, nodp, rnn_pred, fixedrep) or a frame-stack bas
 through `lfa_jax.config.baseline_config` (same env, seeds, budget and evaluation, a 4-frame
 stack, no Stage 1), so every row of a table shares the same overrides.
 
-Variants run one after another; the seeds of a variant train together (`lfa_jax.multiseed`,
-`lfa_jax.baselines.train_seeds`). Folder layout under the root:
+Variants run one after another; the seeds of a variant train together in one training
+loop (`lfa_jax.run.loop`). Folder layout under the root:
 
     ablate.json          env, seeds, the variants asked for so far and each one's summary
-    <variant>/           one variant: seeds.json, summary.json (its wall-clock), config.json,
-      seed_<s>/          and per seed metrics.jsonl and checkpoints
+    <variant>/           one variant: a training workdir (`lfa_jax.run.layout`) of all its seeds
 
 Running again resumes: finished variants are skipped, an interrupted one continues from its
 latest checkpoint. `lfa_jax.report` reads the folder.
@@ -24,10 +23,11 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-from lfa_jax import baselines
 from lfa_jax import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
-from lfa_jax import multiseed
+from lfa_jax.run import layout
+from lfa_jax.run import loop
+from lfa_jax.run import seeds as seeds_lib
 
 ABLATE_FILE = "ablate.json"
 
@@ -41,11 +41,9 @@ def parse_variants(names) -> list[str]:
   if dupes:
     raise ValueError(f"variant(s) {dupes} given twice in --variants")
   for n in names:
-    if n not in config_lib.BASELINES:
-      try:
-        multiseed.check_variant(n)
-      except ValueError as e:
-        raise ValueError(f"{e}, or a baseline {config_lib.BASELINES}") from None
+    if n not in config_lib.BASELINES and n not in config_lib.VARIANTS:
+      raise ValueError(f"unknown variant {n!r}; expected one of {config_lib.VARIANTS}, "
+                       f"or a baseline {config_lib.BASELINES}")
   return names
 
 
@@ -63,19 +61,16 @@ def variant_config(base, variant: str):
 
 
 def train_variant(config, variant: str, seeds, workdir: Path, progress: bool, seed_exec) -> dict:
-  if variant in config_lib.BASELINES:
-    return baselines.train_seeds(config, seeds, str(workdir), progress, seed_exec=seed_exec)
-  return multiseed.train(config, seeds, str(workdir), progress=progress, seed_exec=seed_exec)
+  return loop.train(config, str(workdir), seeds, progress=progress, seed_exec=seed_exec)
 
 
 def finished(workdir: Path, config) -> bool:
   """Whether the variant folder holds a run that reached the config's train.total_steps."""
-  path = workdir / multiseed.SUMMARY_FILE
-  if not path.exists():
+  s = layout.read_summary(workdir)
+  if s is None:
     return False
-  s = json.loads(path.read_text())
-  # LFA's summary has a stage ("joint" once Stage 2 runs); a baseline's has none.
-  return s.get("stage", "joint") == "joint" and int(s.get("env_steps", 0)) >= int(config.train.total_steps)
+  # Older folders' summaries say "joint" (LFA) or nothing (baselines) where this loop says "done".
+  return s.get("stage", loop.DONE) in (loop.DONE, "joint") and int(s.get("env_steps", 0)) >= int(config.train.total_steps)
 
 
 def run(base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool = True,
@@ -86,7 +81,7 @@ def run(base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool 
   error is raised with its name in front). Returns 1 when a signal stopped a variant, else 0.
   """
   variants = parse_variants(variants)
-  seeds = multiseed.check_seeds(seeds)
+  seeds = seeds_lib.check_seeds(seeds)
   configs = {v: variant_config(base, v) for v in variants}
   root = Path(workdir)
   root.mkdir(parents=True, exist_ok=True)
@@ -99,8 +94,8 @@ def run(base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool 
     config = configs[variant]
     folder = root / variant
     if finished(folder, config):
-      print(f"{variant}: finished earlier ({folder / multiseed.SUMMARY_FILE}); skipping")
-      results[variant] = json.loads((folder / multiseed.SUMMARY_FILE).read_text())
+      print(f"{variant}: finished earlier ({folder / layout.SUMMARY_FILE}); skipping")
+      results[variant] = json.loads((folder / layout.SUMMARY_FILE).read_text())
       continue
     print(f"{variant}: seeds {seeds} in {folder}", flush=True)
     tick = time.perf_counter()

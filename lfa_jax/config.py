@@ -158,7 +158,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.train.actor_mode = "sync"
   # Environment worker processes; 0 steps every env in the learner's process.
   c.train.env_workers = 1
-  # Seed axis of multi-seed updates (lfa_jax.multiseed): 'vmap', 'map' (lax.map), 'loop' (a jit per seed), 'auto'.
+  # Seed axis of multi-seed updates (lfa_jax.run.seeds): 'vmap', 'map' (lax.map), 'loop' (a jit per seed), 'auto'.
   c.train.seed_exec = "auto"
   # Truncated BPTT length of the rnn_pred variant.
   c.train.bptt = 20

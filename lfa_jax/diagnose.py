@@ -25,7 +25,8 @@ import numpy as np
 
 from lfa_jax import health
 from lfa_jax import plan
-from lfa_jax import trainer
+from lfa_jax import envs as envs_lib
+from lfa_jax.run import seeds as seeds_lib
 
 SUMMARY = ("kl_total", "active_units", "gap_closed_mu", "gap_closed_sample", "pixel_r2_mu", "pixel_r2_sample",
            "pred_vs_copy", "nll_mean_frame", "nll_floor", "nll_recon_mu", "nll_recon_sample")
@@ -70,9 +71,9 @@ def frames_for(config, train_frames: int, held_frames: int, cache: Optional[str]
               health.HeldOut(z["ho_obs"], z["ho_actions"], z["ho_successor"]))
     except FileNotFoundError:
       pass
-  env_fn = trainer.make_env_fn(config)
+  env_fn = envs_lib.make_env_fn(config)
   n = int(config.train.num_envs)
-  train = health.collect_frames(env_fn, [trainer.train_env_seed(config, i) for i in range(n)], train_frames)
+  train = health.collect_frames(env_fn, [seeds_lib.train_env_seed(config, i) for i in range(n)], train_frames)
   held = health.collect_frames(env_fn, health.health_seeds(config.seed, n), held_frames)
   if cache:
     np.savez(cache, tr_obs=train.obs, tr_actions=train.actions, tr_successor=train.successor,

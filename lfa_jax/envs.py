@@ -32,6 +32,7 @@ the env's np_random, so a seed fixes every episode.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import tempfile
 from typing import Any
@@ -374,5 +375,36 @@ def env_info(name: str, **options) -> EnvInfo:
       raise ValueError(f"{name} has action space {space}; expected Discrete or a 1-D Box")
     dim = int(space.n) if discrete else int(space.shape[0])
     return EnvInfo(tuple(env.observation_space.shape), discrete, dim, o["frame_skip"])
+  finally:
+    env.close()
+
+
+# ----------------------------------------------------------------------------- from a run's config
+
+
+def env_options(config) -> dict:
+  """The `make_env` options of a run's config (its env.* fields)."""
+  opts = {"frame_skip": int(config.env.frame_skip), "image_size": int(config.env.image_size)}
+  if config.env.noop:
+    opts["noop"] = True
+  if config.env.episode_timeout:
+    opts["episode_timeout"] = int(config.env.episode_timeout)
+  return opts
+
+
+def _make_configured(name: str, opts: dict, seed: int) -> gym.Env:
+  return make_env(name, seed=seed, **opts)
+
+
+def make_env_fn(config):
+  """`env_fn(seed) -> env` of a run's config (picklable, for env worker processes)."""
+  return functools.partial(_make_configured, config.env_name, env_options(config))
+
+
+def action_space_of(config) -> gym.Space:
+  """The action space of a run's env (builds one env and closes it)."""
+  env = make_env_fn(config)(0)
+  try:
+    return env.action_space
   finally:
     env.close()

@@ -1,8 +1,8 @@
 """Evaluating a saved agent end to end, as bin/evaluate.py does: which agent, which seeds, what is printed and written.
 
 `evaluate_workdir` needs only a workdir: its config.json and checkpoints/ (or params/, the
-exported params without optimiser state; see `lfa_jax.export`), or a multi-seed folder of
-bin/ablate.py with the position of one seed (`seed_index`). Seeds default to the run's
+exported params without optimiser state; see `lfa_jax.export`), and for a workdir of
+several seeds the position of one seed (`seed_index`). Seeds default to the run's
 'report' set (`seed_set`), which never overlaps the training seeds nor the 'select' seeds on
 which the in-training evaluations chose the best checkpoint; the printed line and the JSON
 (seed_set, seeds) say which set was used. Frame-stack baselines (config algo ppo_stack,
@@ -52,46 +52,34 @@ def saved_algo(workdir) -> str:
     return ckpt_lib.DEFAULT_ALGO
 
 
+def _seed_index(workdir, seed_index: Optional[int]) -> int:
+  """The seed position to load: required for a workdir of several seeds, 0 (its only seed) otherwise."""
+  from lfa_jax.run import layout
+  seeds = layout.read_seeds(workdir) if (Path(workdir) / ckpt_lib.CONFIG_FILE).exists() else [None]
+  if seed_index is None:
+    if len(seeds) > 1:
+      raise export.CheckpointError(f"{workdir} is a multi-seed workdir (seeds {seeds}): pass --seed_index i")
+    return 0
+  return seed_index
+
+
 def load_agent(workdir, step: Optional[int] = None, seed_index: Optional[int] = None) -> export.Agent:
   """The LFA agent of a workdir, or of seed `seed_index` of a multi-seed one (which needs it)."""
-  from lfa_jax import multiseed
-  if seed_index is not None:
-    return multiseed.load_seed_agent(workdir, seed_index, step=step)
-  if multiseed.is_multiseed_workdir(workdir):
-    raise export.CheckpointError(f"{workdir} is a multi-seed workdir (seeds "
-                                 f"{multiseed.read_seeds(workdir)}): pass --seed_index i")
-  return export.load_agent(workdir, step=step)
-
-
-def _baseline_workdir(workdir: str, algo: str, seed_index: Optional[int]) -> str:
-  """The single-run folder of a baseline: `workdir` itself, or its seed_<s>/ of a bin/ablate.py folder."""
-  from lfa_jax import baselines
-  seeds_file = Path(workdir) / baselines.SEEDS_FILE
-  if seed_index is not None:  # a bin/ablate.py baseline folder: seed_<s>/ is a full workdir
-    if not seeds_file.exists():
-      raise ValueError(f"--seed_index is for bin/ablate.py variant folders (with {baselines.SEEDS_FILE}); "
-                       f"{workdir} is a single run: drop --seed_index")
-    run_seeds = json.loads(seeds_file.read_text())["seeds"]
-    if not 0 <= seed_index < len(run_seeds):
-      raise ValueError(f"--seed_index {seed_index} is out of range: {workdir} holds seeds {run_seeds} "
-                       f"(indices 0..{len(run_seeds) - 1})")
-    return str(Path(workdir) / f"seed_{run_seeds[seed_index]}")
-  if seeds_file.exists():
-    run_seeds = json.loads(seeds_file.read_text())["seeds"]
-    raise ValueError(f"{workdir} is a bin/ablate.py folder of {algo!r} with seeds {run_seeds}: pass --seed_index i")
-  return workdir
+  if seed_index is None and (Path(workdir) / export.PARAMS_DIR).exists():
+    return export.load_agent(workdir, step=step)
+  return export.load_agent(workdir, step=step, seed_index=_seed_index(workdir, seed_index))
 
 
 def _evaluate_baseline(workdir: str, algo: str, step, episodes, seeds, seed_set, policy, video, max_steps,
                        seed_index) -> dict:
   """Frame-stack baselines: no reconstruction video, same seeds and summary."""
   from lfa_jax import baselines
-  workdir = _baseline_workdir(workdir, algo, seed_index)
   if video:
     raise ValueError(f"--video shows VAE reconstructions; algo {algo!r} has no VAE")
   if policy != "greedy":
     raise ValueError("--policy sample is for LFA agents; the baselines evaluate their greedy policy")
-  summary = baselines.evaluate(workdir, seeds, episodes, step, max_steps, seed_set)
+  summary = baselines.evaluate(workdir, seeds, episodes, step, max_steps, seed_set,
+                               seed_index=_seed_index(workdir, seed_index))
   print(f"{summary['env']} ({algo}): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
         f"{summary['episodes']} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {summary['source']}; "
         f"{seed_text(summary)})")

@@ -2,7 +2,7 @@
 
 Evaluation seeds come in two disjoint sets per run (seed s, eval.seed_offset O):
   'select': s * 1000 + O + j, j < eval.episodes, the in-training evaluations that choose
-            the best checkpoint (every trainer, LFA and baselines);
+            the best checkpoint (every algorithm);
   'report': s * 1000 + O + REPORT_SEED_SHIFT + j, the final numbers (`bin/evaluate.py`'s
             default), which no checkpoint was chosen on.
 Both lie between the training seeds (s * 1000 + i) and the health seeds (`lfa_jax.health`).
@@ -34,60 +34,91 @@ def env_seeds(config, seed_set: str, episodes: int | None = None) -> list[int]:
   return [base + j for j in range(episodes)]
 
 
-def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequence[int], act_fn,
-             max_steps: int = 100_000, on_frame: Callable | None = None, key: jax.Array | None = None) -> np.ndarray:
-  """Runs one episode per seed with the policy of `act_fn`; returns the returns [K].
+class LatentPolicy:
+  """LFA's policy for `run_episodes`: encode, predict zhat from the last latent and action, act.
 
-  `env_fn(seed)` builds an environment; `act_fn` is `learner.make_act_fn(deterministic=True)`
-  (the greedy policy), or `deterministic=False` to sample the policy, with the step's key
-  folded from `key` (without exploration noise).
-  All episodes step together (one act call a step, batch K); finished ones are masked.
-  `on_frame(k, obs, out)` is called for episode 0 at each step (for videos).
-  With an LSTM predictor (rnn_pred) the carry is threaded through act_fn like prev_mu.
+  `act_fn` is `learner.make_act_fn(deterministic=True)` (the greedy policy), or
+  `deterministic=False` to sample the policy, with the step's key folded from `key`
+  (without exploration noise). With an LSTM predictor (rnn_pred) the carry is threaded
+  through act_fn like prev_mu.
+  """
+
+  def __init__(self, params: nets.Params, act_fn, key: jax.Array | None = None):
+    self.params, self.act_fn = params, act_fn
+    self.key = jax.random.PRNGKey(0) if key is None else key  # the greedy policy ignores it
+    spec = params.spec
+    self.spec = spec
+    self.bounds = None if spec.action.discrete else (spec.action.low, spec.action.high)
+
+  def start(self, obs: np.ndarray):
+    k, spec = len(obs), self.spec
+    prev_action = jnp.zeros((k,) if spec.action.discrete else (k, spec.action.size),
+                            jnp.int32 if spec.action.discrete else jnp.float32)
+    carry = {"carry": nets.initial_carry(spec, k)} if spec.recurrent else {}
+    return jnp.zeros((k, spec.latent_dim), jnp.float32), prev_action, np.ones(k, bool), carry
+
+  def act(self, state, obs: np.ndarray, t: int):
+    prev_mu, prev_action, is_first, carry = state
+    out = self.act_fn(self.params, obs, prev_mu, prev_action, is_first, jnp.float32(0.0),
+                      jax.random.fold_in(self.key, t), **carry)
+    return np.asarray(out.action), out
+
+  def advance(self, state, out, actions: np.ndarray, obs: np.ndarray):
+    """The next step's inputs: this step's latent, the action as executed (clipped), the LSTM carry."""
+    carry = {"carry": out.carry} if self.spec.recurrent else {}
+    return out.mu, actions, np.zeros(len(obs), bool), carry
+
+
+def run_episodes(policy, env_fn: Callable[[int], object], seeds: Sequence[int], max_steps: int = 100_000,
+                 on_frame: Callable | None = None) -> np.ndarray:
+  """Runs one episode per seed with `policy`; returns the returns [K]. The one evaluator of every agent.
+
+  `policy` has `start(obs[K]) -> state`, `act(state, obs, t) -> (actions[K], out)`,
+  `advance(state, out, actions, obs) -> state` and `bounds` ((low, high) that continuous
+  actions are clipped to before the env and `advance` see them, or None). `env_fn(seed)`
+  builds an environment. All episodes step together (one act call a step, batch K);
+  finished ones are masked. `on_frame(k, obs, out)` is called for episode 0 at each step
+  (for videos).
   """
   envs = [env_fn(int(s)) for s in seeds]
   k = len(envs)
-  spec = params.spec
   try:
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)])
     returns = np.zeros(k, np.float64)
     done = np.zeros(k, bool)
-    prev_mu = jnp.zeros((k, spec.latent_dim), jnp.float32)
-    prev_action = jnp.zeros((k,) if spec.action.discrete else (k, spec.action.size),
-                            jnp.int32 if spec.action.discrete else jnp.float32)
-    is_first = np.ones(k, bool)
-    carry = {"carry": nets.initial_carry(spec, k)} if spec.recurrent else {}
-    key = jax.random.PRNGKey(0) if key is None else key  # the greedy policy ignores it
-    zero = jnp.float32(0.0)
+    state = policy.start(obs)
     for t in range(max_steps):
-      out = act_fn(params, obs, prev_mu, prev_action, is_first, zero, jax.random.fold_in(key, t), **carry)
-      actions = np.asarray(out.action)
-      if not spec.action.discrete:  # the env, and the predictor's next prev_action, see it clipped
-        actions = np.clip(actions, spec.action.low, spec.action.high).astype(np.float32)
+      actions, out = policy.act(state, obs, t)
+      if policy.bounds is not None:
+        actions = np.clip(actions, *policy.bounds).astype(np.float32)
       if on_frame is not None and not done[0]:
         on_frame(0, obs[0], jax.tree_util.tree_map(lambda a: np.asarray(a)[0], out))
       for i, env in enumerate(envs):
         if done[i]:
           continue
-        o, r, term, trunc, _ = env.step(actions[i])
+        o, r, term, trunc, _ = env.step(actions[i] if actions[i].ndim else int(actions[i]))
         returns[i] += r
         obs[i] = o
         done[i] = term or trunc
       if done.all():
         break
-      prev_mu, prev_action, is_first = out.mu, actions, np.zeros(k, bool)
-      if spec.recurrent:
-        carry = {"carry": out.carry}
+      state = policy.advance(state, out, actions, obs)
     return returns
   finally:
     for env in envs:
       env.close()
 
 
+def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequence[int], act_fn,
+             max_steps: int = 100_000, on_frame: Callable | None = None, key: jax.Array | None = None) -> np.ndarray:
+  """Returns [K] of LFA's policy (`LatentPolicy(params, act_fn, key)`), one episode per seed (`run_episodes`)."""
+  return run_episodes(LatentPolicy(params, act_fn, key), env_fn, seeds, max_steps, on_frame)
+
+
 def record(host: MutableMapping[str, Any], writer, step: int, returns: Sequence[float], wall_s: float) -> float:
   """Books one evaluation of a run: host['last_eval'] and host['best_eval'], and the eval/* metrics at `step`.
 
-  Every trainer (LFA single- and multi-seed, the baselines) books evaluations through this, so
+  The training loop books every evaluation of every algorithm through this, so
   their metrics.jsonl and best-checkpoint bookkeeping agree. Returns the mean return.
   """
   returns = np.asarray(returns, np.float64)

@@ -20,10 +20,10 @@ import orbax.checkpoint as ocp
 from flax import serialization
 
 from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import envs as envs_lib
 from lfa_jax import evaluation
 from lfa_jax import learner as learner_lib
 from lfa_jax import networks as nets
-from lfa_jax import trainer
 from lfa_jax.checkpoint import CheckpointError
 
 PARAMS_DIR = "params"
@@ -32,12 +32,8 @@ POLICIES = ("greedy", "sample")
 
 
 def _target_params(config) -> nets.Params:
-  env = trainer.make_env_fn(config)(0)
-  try:
-    space = env.action_space
-  finally:
-    env.close()
-  return trainer.build(config, space)
+  from lfa_jax.agents import lfa
+  return lfa.build_state(config)
 
 
 @dataclasses.dataclass
@@ -61,7 +57,7 @@ class Agent:
       raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     act = learner_lib.make_act_fn(deterministic=policy == "greedy")
     recorder = _VideoRecorder(self.params) if video else None
-    returns = evaluation.evaluate(self.params, trainer.make_env_fn(self.config), seeds, act, max_steps=max_steps,
+    returns = evaluation.evaluate(self.params, envs_lib.make_env_fn(self.config), seeds, act, max_steps=max_steps,
                                   on_frame=recorder.add if recorder else None,
                                   key=jax.random.PRNGKey(int(seeds[0]) if len(seeds) else 0))
     if recorder:
@@ -72,14 +68,20 @@ class Agent:
             "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
 
 
-def load_agent(path: str | os.PathLike, step: Optional[int] = None) -> Agent:
+def load_agent(path: str | os.PathLike, step: Optional[int] = None, seed_index: int = 0) -> Agent:
+  """The LFA agent of an exported folder (config.json + params/) or of a training workdir.
+
+  A workdir gives the seed at position `seed_index` of its seeds, from checkpoint `step`
+  (default: the best by evaluation return, else the latest); see `lfa_jax.run.layout`.
+  """
+  from lfa_jax.run import layout
   path = Path(path)
   if not path.exists():
     raise FileNotFoundError(f"{path} does not exist; pass a training workdir or an exported params folder")
-  config = ckpt_lib.load_config(path)
-  ckpt_lib.check_algo(config, "lfa", path)  # a baseline's workdir: lfa_jax.baselines.evaluate
-  target = _target_params(config)
   if (path / PARAMS_DIR).exists() and step is None:
+    config = ckpt_lib.load_config(path)
+    ckpt_lib.check_algo(config, "lfa", path)  # a baseline's workdir: lfa_jax.evaluate
+    target = _target_params(config)
     try:
       restored = ocp.StandardCheckpointer().restore(
           (path / PARAMS_DIR).absolute(), serialization.to_state_dict(jax.device_get(target.params)))
@@ -88,19 +90,15 @@ def load_agent(path: str | os.PathLike, step: Optional[int] = None) -> Agent:
       raise CheckpointError(f"exported params in {path / PARAMS_DIR} are corrupt or do not match "
                             f"{path / ckpt_lib.CONFIG_FILE} ({type(e).__name__}: {e})") from e
     return Agent(config, params, str(path / PARAMS_DIR))
-  checkpointer = ckpt_lib.Checkpointer(path, create=False)
-  try:
-    if step is None:
-      step = checkpointer.best_step() or checkpointer.latest_step()
-    state, host, _ = checkpointer.restore(target, step, with_replay=False)
-  finally:
-    checkpointer.close()
-  return Agent(config, state.params, f"{checkpointer.directory / str(step)} (env step {host['env_steps']})")
+  ckpt_lib.check_algo(ckpt_lib.load_config_dict(path), "lfa", path)
+  config, params, source = layout.load_params(path, seed_index, step)
+  return Agent(config, params, source)
 
 
-def export_params(workdir: str | os.PathLike, out: str | os.PathLike, step: Optional[int] = None) -> Path:
-  """Writes out/config.json and out/params (params only) from a workdir's checkpoint."""
-  agent = load_agent(workdir, step)
+def export_params(workdir: str | os.PathLike, out: str | os.PathLike, step: Optional[int] = None,
+                  seed_index: int = 0) -> Path:
+  """Writes out/config.json and out/params (params only) of one seed from a workdir's checkpoint."""
+  agent = load_agent(workdir, step, seed_index)
   out = Path(out).absolute()
   out.mkdir(parents=True, exist_ok=True)
   ckpt_lib.write_config(out, agent.config)

@@ -336,8 +336,8 @@ class Monitor:
 
 def held_out_for(config, frames: int) -> HeldOut:
   """The held-out frames of a run's config (the same ones its training logged `rep/*` on)."""
-  from lfa_jax import trainer  # the env factory of the training loop; trainer imports this module
-  return collect_frames(trainer.make_env_fn(config), health_seeds(int(config.seed), int(config.train.num_envs)),
+  from lfa_jax import envs as envs_lib
+  return collect_frames(envs_lib.make_env_fn(config), health_seeds(int(config.seed), int(config.train.num_envs)),
                         frames)
 
 
@@ -349,12 +349,8 @@ def pretrain_on_frames(config, frames: HeldOut, updates: int, seed: int = 0):
   with `seed`. The state is donated to the next step: use it before asking for the next.
   """
   from lfa_jax import learner as learner_lib
-  from lfa_jax import trainer
-  env = trainer.make_env_fn(config)(0)
-  try:
-    state = trainer.build(config, env.action_space)
-  finally:
-    env.close()
+  from lfa_jax.agents import lfa
+  state = lfa.build_state(config)
   step = learner_lib.Learner(config).pretrain_step
   pairs = np.nonzero(frames.successor)[0]
   rng = np.random.default_rng(seed)

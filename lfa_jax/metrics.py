@@ -42,7 +42,7 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
 class MetricsWriter:
   """Appends `{"step": ..., **scalars}` records; on resume, cuts the log back to the checkpoint.
 
-  `count` is the number of records in the file. A trainer saves it with each checkpoint
+  `count` is the number of records in the file. The loop saves it with each checkpoint
   and passes it back as `resume_records`: the log then keeps exactly its first
   `resume_records` records, whatever their steps (Stage 1's pre-training records all
   share one env step). Checkpoints without the count fall back to `resume_step`: records

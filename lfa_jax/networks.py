@@ -291,7 +291,7 @@ def make_spec(obs_shape: Sequence[int], action_spec: ActionSpec | gym.Space, con
       channels=channels,
       hidden=int(net["hidden"]),
       conv_impl=net["conv_impl"],
-      compute_dtype=hardware.resolve_compute_dtype(net["compute_dtype"]),  # 'auto' here only outside a trainer
+      compute_dtype=hardware.resolve_compute_dtype(net["compute_dtype"]),  # 'auto' here only outside the training loop
       use_predictor=config["variant"] != "nodp",
       q_head=bool(net["q_head"]),
       init_log_std=float(net["init_log_std"]),

@@ -5,7 +5,7 @@
 rollout samples), one `ppo_update` on a num_envs x rollout_len rollout, one acting call at
 num_envs (and at eval.episodes), and, with the config's envs, a random-policy chunk and a
 policy rollout through the real `Actor`. `estimate(config, timings)` turns them into the
-expected wall-clock of the trainer's schedule:
+expected wall-clock of the training loop's schedule:
 
   Stage 1  collection: pretrain_steps random steps;
            pre-training: pretrain_epochs x (pairs // rep_batch) pretrain steps.
@@ -70,8 +70,8 @@ def _actions(rng, spec: nets.ActionSpec, shape) -> np.ndarray:
 
 def _obs_and_action(config) -> tuple:
   from lfa_jax import envs as envs_lib
-  from lfa_jax import trainer
-  info = envs_lib.env_info(config.env_name, **trainer.env_options(config))
+from lfa_jax.run import seeds as seeds_lib
+  info = envs_lib.env_info(config.env_name, **envs_lib.env_options(config))
   if info.discrete:
     return info.obs_shape, nets.ActionSpec("discrete", info.action_dim)
   return info.obs_shape, nets.ActionSpec("continuous", info.action_dim, (-1.0,) * info.action_dim,
@@ -145,10 +145,9 @@ def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
 
 def _measure_envs(config, learner, params, timings: Timings, repeats: int) -> None:
   from lfa_jax import actor as actor_lib
-  from lfa_jax import trainer
   t = config.train
-  env_fn = trainer.make_env_fn(config)
-  env_fns = [functools.partial(env_fn, trainer.train_env_seed(config, i)) for i in range(t.num_envs)]
+  env_fn = envs_lib.make_env_fn(config)
+  env_fns = [functools.partial(env_fn, seeds_lib.train_env_seed(config, i)) for i in range(t.num_envs)]
   size = int(t.num_envs * t.rollout_len)
   with actor_lib.Actor(env_fns, learner.act, int(t.rollout_len), num_workers=int(t.env_workers),
                        seed=int(config.seed), mode="sync", latent_dim=int(config.net.latent_dim),
@@ -165,7 +164,7 @@ def _measure_envs(config, learner, params, timings: Timings, repeats: int) -> No
 
 
 def _eval_points(config) -> int:
-  """Evaluations the trainer runs: each rollout that crosses a multiple of eval.every, and the last."""
+  """Evaluations the training loop runs: each rollout that crosses a multiple of eval.every, and the last."""
   t, every = config.train, int(config.eval.every)
   size = int(t.num_envs * t.rollout_len)
   step, last, count = int(t.pretrain_steps), int(t.pretrain_steps), 0

@@ -100,10 +100,10 @@ def rep(workdirs, out, title=None):
 def _rollout_frames(workdir, steps, seed):
   """Observations, latents, reconstructions, predictions and rewards of one deterministic episode."""
   import jax
-  from lfa_jax import export, learner as learner_lib, networks as nets, trainer
+  from lfa_jax import envs as envs_lib, export, learner as learner_lib, networks as nets
   agent = export.load_agent(workdir)
   params, spec = agent.params, agent.params.spec
-  env = trainer.make_env_fn(agent.config)(seed)
+  env = envs_lib.make_env_fn(agent.config)(seed)
   act = learner_lib.make_act_fn(deterministic=True)
   obs, _ = env.reset(seed=seed)
   prev_mu = np.zeros((1, spec.latent_dim), np.float32)

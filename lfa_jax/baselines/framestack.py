@@ -24,6 +24,8 @@ from typing import Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
+from lfa_jax import evaluation
+
 
 def check_stack_size(k: int) -> int:
   if not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 1:
@@ -193,39 +195,30 @@ class StackReplay:
       self.valid[s, self._last(s)] = False
 
 
+class StackPolicy:
+  """A frame-stack policy for `lfa_jax.evaluation.run_episodes`: `act_fn(params, stacks u8[K, H, W, k*C])`
+  -> actions, on the last k frames of each episode. Continuous actions are clipped to
+  [action_low, action_high] (None: not clipped)."""
+
+  def __init__(self, act_fn: Callable, params, k: int, action_low=None, action_high=None):
+    self.act_fn, self.params, self.k = act_fn, params, k
+    self.bounds = None if action_low is None else (action_low, action_high)
+
+  def start(self, obs: np.ndarray):
+    stacker = FrameStacker(len(obs), obs.shape[1:], self.k)
+    return stacker, stacker.reset(obs)
+
+  def act(self, state, obs: np.ndarray, t: int):
+    _, stacks = state
+    actions = np.asarray(self.act_fn(self.params, stacks))
+    return actions, actions
+
+  def advance(self, state, out, actions: np.ndarray, obs: np.ndarray):
+    stacker, _ = state
+    return stacker, stacker.step(obs, np.zeros(len(obs), bool))
+
+
 def evaluate_stacked(act_fn: Callable, params, env_fn: Callable[[int], object], seeds: Sequence[int], k: int,
                      action_low=None, action_high=None, max_steps: int = 100_000) -> np.ndarray:
-  """One deterministic episode per seed, stepped as one batch; returns the returns [K].
-
-  `act_fn(params, stacks u8[K, H, W, k*C]) -> actions` is the deterministic policy.
-  Continuous actions are clipped to [action_low, action_high] (None: not clipped).
-  """
-  envs = [env_fn(int(s)) for s in seeds]
-  n = len(envs)
-  try:
-    first = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)])
-    stacker = FrameStacker(n, first.shape[1:], k)
-    stacks = stacker.reset(first)
-    obs = first.copy()
-    returns = np.zeros(n, np.float64)
-    done = np.zeros(n, bool)
-    no_reset = np.zeros(n, bool)
-    for _ in range(max_steps):
-      actions = np.asarray(act_fn(params, stacks))
-      for i, env in enumerate(envs):
-        if done[i]:
-          continue
-        a = actions[i]
-        if action_low is not None:
-          a = np.clip(a, action_low, action_high)
-        o, r, term, trunc, _ = env.step(a if a.ndim else int(a))
-        returns[i] += r
-        obs[i] = o
-        done[i] = term or trunc
-      if done.all():
-        break
-      stacks = stacker.step(obs, no_reset)
-    return returns
-  finally:
-    for env in envs:
-      env.close()
+  """One deterministic episode per seed of a frame-stack policy (`StackPolicy`), stepped as one batch."""
+  return evaluation.run_episodes(StackPolicy(act_fn, params, k, action_low, action_high), env_fn, seeds, max_steps)

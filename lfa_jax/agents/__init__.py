@@ -1,0 +1,27 @@
+"""The algorithms, each an agent of the one training loop (`lfa_jax.run.loop`).
+
+`lfa`        the Latent Field Agent (VAE + latent predictor + PPO on the latent);
+`ppo_stack`  PPO on k stacked frames through the same CNN, trained end to end;
+`sac_stack`  SAC on k stacked frames (twin critics, target networks, tuned entropy).
+
+`config.algo` picks one. Every module here has `Agent(config, seeds, seed_exec)` and
+`build_state(config)`, a fresh single-seed train state to restore a checkpoint into.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from lfa_jax.config import ALGOS
+
+
+def module(algo: str):
+  """The module of `algo`."""
+  if algo not in ALGOS:
+    raise ValueError(f"unknown algo {algo!r}; expected one of {ALGOS}")
+  return importlib.import_module(f"lfa_jax.agents.{algo}")
+
+
+def make_agent(config, seeds, seed_exec: str):
+  """The agent of `config.algo` over `seeds` (the loop's agent factory)."""
+  return module(config.get("algo", "lfa")).Agent(config, seeds, seed_exec)

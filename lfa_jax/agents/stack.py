@@ -1,0 +1,102 @@
+"""What the frame-stack baselines share in the loop: each seed's envs and frame stacks, and their evaluation.
+
+The CNN is LFA's encoder with the k-frame stack as input channels (see
+`lfa_jax.baselines.common`); envs are seeded as LFA's (`run.seeds.train_env_seed`),
+and evaluation runs on LFA's evaluation seeds, so the baselines and LFA see the
+same episodes.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import numpy as np
+
+from lfa_jax import envs as envs_lib
+from lfa_jax import evaluation
+from lfa_jax import networks as nets
+from lfa_jax.baselines import framestack
+from lfa_jax.run import seeds as seeds_lib
+from lfa_jax.vector import VectorEnv
+
+
+class StackSeed:
+  """One seed's vector envs, frame stacks, episode statistics and numpy Generator."""
+
+  def __init__(self, config):
+    self.config = config
+    self.seed = int(config.seed)
+    t = config.train
+    self.k = int(config.env.frame_stack)
+    self.eval_env_fn = envs_lib.make_env_fn(config)
+    env_fns = [functools.partial(self.eval_env_fn, seeds_lib.train_env_seed(config, i)) for i in range(t.num_envs)]
+    self.vec = VectorEnv(env_fns, t.env_workers, restart_seed=self.seed)
+    self.action_spec = nets.ActionSpec.from_space(self.vec.single_action_space)
+    self.obs_shape = framestack.stacked_shape(self.vec.obs_shape, self.k)
+    self.stacker = framestack.FrameStacker(t.num_envs, self.vec.obs_shape, self.k)
+    self.rng = seeds_lib.host_rng(self.seed)
+    self.ep_return = np.zeros(t.num_envs)
+    self.ep_length = np.zeros(t.num_envs, np.int64)
+    self.episodes: list[tuple] = []  # finished since the last `take_episodes`
+    self.obs = None
+    self.stacks = None
+
+  def reset(self) -> np.ndarray:
+    """The envs' first frames (at the start and on resume: an episode cut by a stop is not counted)."""
+    self.obs = self.vec.reset()
+    self.stacks = self.stacker.reset(self.obs)
+    return self.obs
+
+  def random_actions(self, n: int) -> np.ndarray:
+    spec = self.action_spec
+    if spec.discrete:
+      return self.rng.integers(spec.size, size=n).astype(np.int32)
+    return self.rng.uniform(np.asarray(spec.low), np.asarray(spec.high), (n, spec.size)).astype(np.float32)
+
+  def env_step(self, actions: np.ndarray):
+    """Steps the envs (continuous actions clipped to the bounds); updates the stacks and episode statistics.
+
+    Returns (StepResult, final stacks where an episode ended).
+    """
+    env_actions = actions
+    if not self.action_spec.discrete:
+      env_actions = np.clip(actions, self.action_spec.low, self.action_spec.high)
+    res = self.vec.step(env_actions)
+    done = res.terminated | res.truncated
+    final = self.stacker.final(res.final_obs)
+    self.ep_return += res.reward
+    self.ep_length += 1
+    for i in np.flatnonzero(done | res.crashed):
+      if done[i]:
+        self.episodes.append((float(self.ep_return[i]), int(self.ep_length[i])))
+      self.ep_return[i], self.ep_length[i] = 0.0, 0
+    self.stacks = self.stacker.step(res.obs, done | res.crashed)
+    self.obs = res.obs
+    return res, final
+
+  def take_episodes(self) -> list:
+    out, self.episodes = self.episodes, []
+    return out
+
+  def evaluate(self, act_deterministic, params, seed_set: str = "select") -> np.ndarray:
+    spec = self.action_spec
+    return framestack.evaluate_stacked(
+        act_deterministic, params, self.eval_env_fn, evaluation.env_seeds(self.config, seed_set), self.k,
+        None if spec.discrete else np.asarray(spec.low), None if spec.discrete else np.asarray(spec.high))
+
+  def close(self) -> None:
+    self.vec.close()
+
+
+def make_seeds(configs: Sequence) -> list[StackSeed]:
+  """A StackSeed per config; closes the ones built if one fails."""
+  out = []
+  try:
+    for c in configs:
+      out.append(StackSeed(c))
+  except BaseException:
+    for s in out:
+      s.close()
+    raise
+  return out

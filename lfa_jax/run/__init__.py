@@ -1,0 +1,1 @@
+"""Running experiments: the training loop, the seed axis, the workdir layout."""

@@ -1,0 +1,143 @@
+"""The on-disk layout of a training run, the same for every algorithm and any number of seeds.
+
+    <workdir>/
+      config.json            the run's config (its `seed` field is the first seed)
+      seeds.json             {"seeds": [...]}: checked on resume
+      checkpoints/<n>/       orbax: the train state stacked over the seeds [S, ...], the host
+                             counters of the loop and of every seed, every seed's replay
+      seed_<s>/config.json   the config of seed s alone (for plots and tools that read one run)
+      seed_<s>/metrics.jsonl that seed's log
+      summary.json           seeds, env steps, wall-clock, last / best evaluation per seed
+
+A run of one seed is S = 1. Workdirs written before this layout (a single run with
+metrics.jsonl and an unstacked checkpoint at the top) still load for evaluation and
+plotting through the functions here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Optional
+
+from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import metrics as metrics_lib
+
+SEEDS_FILE = "seeds.json"
+SUMMARY_FILE = "summary.json"
+
+
+def seed_dir(workdir: str | os.PathLike, seed: int) -> Path:
+  return Path(workdir) / f"seed_{int(seed)}"
+
+
+def is_run(workdir: str | os.PathLike) -> bool:
+  """A workdir in this layout (it has seeds.json)."""
+  return (Path(workdir) / SEEDS_FILE).exists()
+
+
+def is_legacy_single(workdir: str | os.PathLike) -> bool:
+  """A single-run workdir of the older layout: metrics.jsonl at the top and no seeds.json."""
+  workdir = Path(workdir)
+  return not is_run(workdir) and (workdir / ckpt_lib.CONFIG_FILE).exists()
+
+
+def read_seeds(workdir: str | os.PathLike) -> list[int]:
+  """The seeds of a run; an older single-run workdir has one, its config's seed."""
+  workdir = Path(workdir)
+  if is_run(workdir):
+    return [int(s) for s in json.loads((workdir / SEEDS_FILE).read_text())["seeds"]]
+  if is_legacy_single(workdir):
+    return [int(ckpt_lib.load_config_dict(workdir).get("seed", 0))]
+  raise ckpt_lib.CheckpointError(f"{workdir} is not a training workdir (no {SEEDS_FILE} or {ckpt_lib.CONFIG_FILE})")
+
+
+def seed_index(workdir: str | os.PathLike, index: int) -> int:
+  """The seed at position `index` of a run's seeds.json, with a clear error when out of range."""
+  seeds = read_seeds(workdir)
+  if not 0 <= index < len(seeds):
+    raise ckpt_lib.CheckpointError(f"--seed_index {index} is out of range: {workdir} holds seeds {seeds} "
+                                   f"(indices 0..{len(seeds) - 1})")
+  return seeds[index]
+
+
+def metrics_path(workdir: str | os.PathLike, seed: Optional[int] = None) -> Path:
+  """The metrics.jsonl of one seed of a run (default: the first); the top-level one of an older workdir."""
+  workdir = Path(workdir)
+  if not is_run(workdir):
+    return workdir / metrics_lib.METRICS_FILE
+  seeds = read_seeds(workdir)
+  return seed_dir(workdir, seeds[0] if seed is None else seed) / metrics_lib.METRICS_FILE
+
+
+def read_metrics(workdir: str | os.PathLike, seed: Optional[int] = None) -> list[dict]:
+  return metrics_lib.read_metrics(metrics_path(workdir, seed))
+
+
+def write_json(path: str | os.PathLike, obj) -> None:
+  """Writes `obj` as JSON atomically (a temp file, then a rename)."""
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_suffix(path.suffix + ".tmp")
+  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
+  os.replace(tmp, path)
+
+
+def read_summary(workdir: str | os.PathLike) -> Optional[dict]:
+  path = Path(workdir) / SUMMARY_FILE
+  return json.loads(path.read_text()) if path.exists() else None
+
+
+# ----------------------------------------------------------------------------- restoring a seed's params
+
+
+def checkpoint_root(workdir: str | os.PathLike, seed: int) -> tuple[Path, bool]:
+  """(folder holding the checkpoints/ of `seed`, whether its state is stacked over seeds).
+
+  This layout keeps one stacked checkpoint at the top. Older workdirs hold an unstacked
+  single run at the top, or (baseline seed folders) one unstacked run per seed_<s>/.
+  """
+  workdir = Path(workdir)
+  if (workdir / ckpt_lib.CHECKPOINT_DIR).exists():
+    return workdir, is_run(workdir)
+  sub = seed_dir(workdir, seed)
+  if (sub / ckpt_lib.CHECKPOINT_DIR).exists():
+    return sub, False
+  raise ckpt_lib.CheckpointError(f"no checkpoints in {workdir} (expected {workdir / ckpt_lib.CHECKPOINT_DIR})")
+
+
+def load_params(workdir: str | os.PathLike, index: int = 0, step: Optional[int] = None):
+  """(config of that seed, params, source) of the seed at position `index` of a workdir's seeds.
+
+  Any algorithm, this layout or an older one. `step`: a checkpoint number (default: the
+  best by evaluation return, else the latest).
+  """
+  import jax
+  import jax.numpy as jnp
+
+  from lfa_jax import agents
+  from lfa_jax.run import seeds as seeds_lib
+
+  workdir = Path(workdir)
+  if not workdir.exists():
+    raise FileNotFoundError(f"{workdir} does not exist; pass a training workdir")
+  seeds = read_seeds(workdir)
+  seed = seed_index(workdir, index)
+  root, stacked = checkpoint_root(workdir, seed)
+  config = seeds_lib.seed_config(ckpt_lib.load_config(root), seed)
+  algo = ckpt_lib.saved_algo(config)
+  single = agents.module(algo).build_state(config)
+  target = (jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(seeds), *a.shape)), single)
+            if stacked else single)
+  checkpointer = ckpt_lib.Checkpointer(root, create=False)
+  try:
+    if step is None:
+      step = checkpointer.best_step() or checkpointer.latest_step()
+    state, host, _ = checkpointer.restore(target, step, with_replay=False)
+  finally:
+    checkpointer.close()
+  ckpt_lib.check_algo(host, algo, checkpointer.directory / str(step))
+  params = seeds_lib.index(state.params, seeds.index(seed)) if stacked else state.params
+  where = f"{checkpointer.directory / str(step)}" + (f" seed {seed}" if len(seeds) > 1 else "")
+  return config, params, f"{where} (env step {host['env_steps']})"

@@ -1,0 +1,364 @@
+"""The training loop: one for every algorithm and any number of seeds.
+
+`train(config, workdir, seeds)` builds the config's agent (`lfa_jax.agents`) over the
+seeds and runs its stages in order. An agent is an interface (`Agent`): it builds
+the stacked train state, names its stages, takes one step of a stage at a time,
+and evaluates its policy. The loop owns everything around that, written once:
+
+* stages and their order, resumed at the stage (and step) a checkpoint left;
+* schedules: an evaluation every `eval.every` env steps in the stages that evaluate
+  and at the end of training; a checkpoint every `log.checkpoint_every` env steps
+  (`log.pretrain_checkpoint_every` updates in a stage counted in updates), after
+  every evaluation and at the end of every stage;
+* SIGINT / SIGTERM: a checkpoint, then a clean return;
+* logs: each seed's metrics.jsonl (episode returns included), cut back to the
+  restored checkpoint on resume; summary.json;
+* checkpoints: the stacked state, the host counters of the loop and the agent,
+  every seed's numpy Generator and replay (`lfa_jax.checkpoint`, atomic, verified);
+* the workdir layout of `lfa_jax.run.layout`.
+
+Nothing is written to the workdir until the agent (its envs and networks) is built:
+a start that fails there leaves the workdir as it was.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Optional, Protocol, Sequence
+
+import jax
+import numpy as np
+
+from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import config as config_lib
+from lfa_jax import evaluation
+from lfa_jax import hardware
+from lfa_jax import metrics as metrics_lib
+from lfa_jax.run import layout
+from lfa_jax.run import seeds as seeds_lib
+
+log = logging.getLogger(__name__)
+
+DONE = "done"  # the stage name of a finished run
+
+
+class StepOut(NamedTuple):
+  """What one step of a stage did, for every seed.
+
+  steps: env steps taken by each seed (all seeds step together); metrics: one dict per
+  seed, written at the env step after the step (empty: nothing to write); episodes: per
+  seed, the (return, length) of the episodes that finished.
+  """
+  steps: int
+  metrics: Sequence[dict]
+  episodes: Sequence[Sequence[tuple]] = ()
+
+
+class Stage(NamedTuple):
+  """One stage of an agent's training.
+
+  step(state, env_steps) -> (state, StepOut); done(env_steps) -> bool, checked before
+  every step. One checkpoint every `save_every` units of the stage's work (0: only at
+  the stage's end), counted by progress() (None: env steps). evaluates: evaluations every eval.every env steps. finish(state, env_steps)
+  -> per-seed metrics written when the stage ends (None: nothing).
+  """
+  name: str
+  step: Callable[[Any, int], tuple]
+  done: Callable[[int], bool]
+  save_every: int
+  progress: Optional[Callable[[], int]] = None
+  evaluates: bool = False
+  finish: Optional[Callable[[Any, int], Sequence[dict]]] = None
+
+
+class Agent(Protocol):
+  """What the loop needs from an algorithm trained over `seeds` in lockstep."""
+
+  algo: str
+  configs: Sequence[Any]  # one config per seed
+
+  def init_state(self) -> Any:
+    """The train state of every seed, stacked on a leading seed axis."""
+
+  def stages(self) -> Sequence[Stage]:
+    """The stages, in order."""
+
+  def evaluate(self, state, seed_set: str = "select") -> Sequence[np.ndarray]:
+    """Returns of the policy of every seed on that seed's `seed_set` episodes."""
+
+  def on_evaluate(self, state, env_steps: int) -> Sequence[dict]:
+    """Extra per-seed metrics written with each evaluation (may be empty dicts)."""
+
+  def state_dict(self) -> dict:
+    """The agent's host counters and numpy Generator states (JSON)."""
+
+  def load_state_dict(self, state: dict) -> None: ...
+
+  def replay_state(self) -> Optional[Sequence[dict]]:
+    """Each seed's replay as arrays (None: the agent keeps none)."""
+
+  def load_replay_state(self, replays: Sequence[dict]) -> None: ...
+
+  def close(self) -> None: ...
+
+
+class StopFlag:
+  """Set by SIGINT / SIGTERM; the loop saves a checkpoint and returns."""
+
+  def __init__(self):
+    self.set = False
+    self._old = {}
+
+  def __enter__(self):
+    for sig in (signal.SIGINT, signal.SIGTERM):
+      try:
+        self._old[sig] = signal.signal(sig, self._handle)
+      except ValueError:  # not the main thread
+        pass
+    return self
+
+  def _handle(self, signum, frame):
+    log.warning("signal %d: saving a checkpoint and stopping", signum)
+    self.set = True
+
+  def __exit__(self, *exc):
+    for sig, old in self._old.items():
+      signal.signal(sig, old)
+
+
+def due(before: int, after: int, every: int) -> bool:
+  """Whether a multiple of `every` lies in (before, after]."""
+  return every > 0 and after // every > before // every
+
+
+class Loop:
+  """Runs one agent's stages in one workdir; see the module docstring."""
+
+  def __init__(self, make_agent: Callable[[Any, Sequence[int], str], Agent], config, workdir: str,
+               seeds: Optional[Sequence[int]] = None, progress: bool = True, seed_exec: Optional[str] = None):
+    config_lib.validate(config)
+    self.seeds = seeds_lib.check_seeds([int(config.seed)] if seeds is None else seeds)
+    config = hardware.resolve_config(config, workdir)  # before the networks and config.json
+    self.config = seeds_lib.seed_config(config, self.seeds[0])
+    self.workdir = Path(workdir)
+    self.progress = progress
+    self.seed_exec = seeds_lib.resolve_seed_exec(seed_exec or config.train.seed_exec)
+    self._check_seeds_file()
+    ckpt_lib.check_config(self.workdir, self.config)
+    older_seed_folders = (not (self.workdir / ckpt_lib.CHECKPOINT_DIR).exists()
+                          and any(self.workdir.glob(f"seed_*/{ckpt_lib.CHECKPOINT_DIR}")))
+    if older_seed_folders or (layout.is_legacy_single(self.workdir) and ckpt_lib.has_checkpoint(self.workdir)):
+      raise ckpt_lib.CheckpointError(
+          f"{self.workdir} holds single-run checkpoints of an older layout: they still evaluate (bin/evaluate.py), "
+          f"but training cannot resume it. Start a new workdir.")
+    self.agent = make_agent(self.config, self.seeds, self.seed_exec)
+    self.checkpointer = None
+    self.logs: list[metrics_lib.MetricsWriter] = []
+    try:
+      self.state = self.agent.init_state()
+      self._stages = list(self.agent.stages())
+      dirs = [layout.seed_dir(self.workdir, s) for s in self.seeds]
+      ckpt_lib.check_writable(self.workdir, self.workdir / ckpt_lib.CHECKPOINT_DIR, *dirs)
+      ckpt_lib.write_config(self.workdir, self.config)
+      layout.write_json(self.workdir / layout.SEEDS_FILE, {"seeds": self.seeds})
+      for c, d in zip(self.agent.configs, dirs):
+        ckpt_lib.write_config(d, c)
+      self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=self.config.log.keep)
+      self.host = {"algo": self.agent.algo, "seeds": self.seeds, "seed_exec": self.seed_exec,
+                   "stage": self._stages[0].name, "env_steps": 0, "wall_s": 0.0, "last_eval_step": 0, "saves": 0,
+                   "per_seed": [{"episodes": 0, "best_eval": None, "last_eval": None} for _ in self.seeds]}
+      restored = self.checkpointer.restore_intact(self.state)  # falls back past corrupt checkpoints
+      self.resumed_from = None if restored is None else restored[0]
+      if restored is not None:
+        self._restore(*restored)
+      resume_step = None if restored is None else self.env_steps
+      for i, d in enumerate(dirs):
+        records = None if restored is None else self.host["per_seed"][i].get("metrics_records")
+        self.logs.append(metrics_lib.MetricsWriter(d, self.config.log.tensorboard, resume_step=resume_step,
+                                                   resume_records=records))
+    except BaseException:
+      self._close()
+      raise
+    self._progress_at_save = self._stage_progress()
+    self._start = time.perf_counter()
+    self._wall0 = float(self.host["wall_s"])
+
+  # -- workdir ------------------------------------------------------------------------
+
+  def _check_seeds_file(self) -> None:
+    path = self.workdir / layout.SEEDS_FILE
+    if path.exists() and ckpt_lib.has_checkpoint(self.workdir):  # no checkpoint: a fresh workdir
+      old = layout.read_seeds(self.workdir)
+      if old != self.seeds:
+        raise ckpt_lib.CheckpointError(
+            f"workdir {self.workdir} holds seeds {old}, not {self.seeds}. Pass the same seeds to resume, "
+            f"or use a new workdir.")
+
+  def _restore(self, step: int, state, host: dict, replay) -> None:
+    where = self.checkpointer.directory / str(step)
+    ckpt_lib.check_algo(host, self.agent.algo, where)
+    if host.get("seeds") != self.seeds:
+      raise ckpt_lib.CheckpointError(f"checkpoint {where} holds seeds {host.get('seeds')}, not {self.seeds}")
+    if "agent" not in host:
+      raise ckpt_lib.CheckpointError(
+          f"checkpoint {where} was written by an older version of the training loop: it still evaluates "
+          f"(bin/evaluate.py --seed_index), but training cannot resume it. Start a new workdir.")
+    self.state = state
+    self.agent.load_state_dict(host.pop("agent"))
+    host["seed_exec"] = self.seed_exec  # may change on resume: same numerics
+    self.host.update(host)
+    if replay is not None:
+      self.agent.load_replay_state([replay[f"seed_{s}"] for s in self.seeds])
+    log.info("resumed %s from checkpoint %d at env step %d (stage %s)", self.workdir, step, self.env_steps,
+             self.host["stage"])
+
+  @property
+  def env_steps(self) -> int:
+    """Environment steps of each seed (all seeds advance together)."""
+    return int(self.host["env_steps"])
+
+  def wall_s(self) -> float:
+    return self._wall0 + time.perf_counter() - self._start
+
+  def _stage(self) -> Optional[Stage]:
+    return next((s for s in self._stages if s.name == self.host["stage"]), None)
+
+  def _stage_progress(self) -> int:
+    return self._progress(self._stage())
+
+  def _progress(self, stage: Optional[Stage]) -> int:
+    if stage is None:
+      return 0
+    return stage.progress() if stage.progress is not None else self.env_steps
+
+  def save(self, eval_returns: Optional[Sequence[float]] = None) -> None:
+    self.host["wall_s"] = self.wall_s()
+    for h, writer in zip(self.host["per_seed"], self.logs):
+      h["metrics_records"] = writer.count  # the exact cut-back of its metrics.jsonl on resume
+    self.host["saves"] += 1
+    host = dict(self.host, agent=self.agent.state_dict())
+    replays = self.agent.replay_state() if self.config.log.save_replay else None
+    replay = None if replays is None else {f"seed_{s}": r for s, r in zip(self.seeds, replays)}
+    mean = None if eval_returns is None else float(np.mean(eval_returns))
+    # Checkpoints are numbered by save, not by env step: the end of Stage 1's collection
+    # and the end of its pre-training share an env step. host["env_steps"] has the step.
+    self.checkpointer.save(self.host["saves"], self.state, host, replay, mean)
+    self._progress_at_save = self._stage_progress()
+    self.write_summary()
+
+  def write_summary(self) -> dict:
+    summary = {"algo": self.agent.algo, "variant": self.config.get("variant", self.agent.algo)
+               if self.agent.algo == "lfa" else self.agent.algo,
+               "env_name": self.config.env_name, "seeds": self.seeds, "seed_exec": self.seed_exec,
+               "backend": jax.default_backend(), "env_steps": self.env_steps,
+               "total_steps": int(self.config.train.total_steps), "stage": self.host["stage"],
+               "wall_s": self.wall_s(),
+               "last_eval": {str(s): h["last_eval"] for s, h in zip(self.seeds, self.host["per_seed"])},
+               "best_eval": {str(s): h["best_eval"] for s, h in zip(self.seeds, self.host["per_seed"])}}
+    layout.write_json(self.workdir / layout.SUMMARY_FILE, summary)
+    return summary
+
+  # -- booking ------------------------------------------------------------------------
+
+  def _write(self, per_seed: Sequence[dict]) -> None:
+    for writer, m in zip(self.logs, per_seed):
+      if m:
+        writer.write(self.env_steps, m)
+
+  def _book(self, out: StepOut) -> None:
+    """Counts a step's env steps, adds the episodes it finished to each seed's record, writes them."""
+    self.host["env_steps"] += int(out.steps)
+    records = [dict(m, wall_s=self.wall_s()) if m and out.steps else dict(m) for m in out.metrics]
+    for i, episodes in enumerate(out.episodes):
+      if episodes:
+        self.host["per_seed"][i]["episodes"] += len(episodes)
+        records[i].update({"train/episode_return": float(np.mean([e[0] for e in episodes])),
+                           "train/episode_length": float(np.mean([e[1] for e in episodes])),
+                           "train/episodes": len(episodes)})
+    self._write(records)
+
+  def evaluate(self) -> list[float]:
+    """Evaluates every seed on its selection seeds; books eval/* and the agent's extra metrics."""
+    means = []
+    for h, writer, returns in zip(self.host["per_seed"], self.logs, self.agent.evaluate(self.state)):
+      means.append(evaluation.record(h, writer, self.env_steps, returns, self.wall_s()))
+    self._write(self.agent.on_evaluate(self.state, self.env_steps))
+    self.host["last_eval_step"] = self.env_steps
+    return means
+
+  # -- running ------------------------------------------------------------------------
+
+  def _run_stage(self, stage: Stage, stop: StopFlag, bar) -> bool:
+    """Steps `stage` until it is done or a stop; returns whether it finished."""
+    total = int(self.config.train.total_steps)
+    while not stop.set:
+      if stage.done(self.env_steps):
+        break
+      before = self.env_steps
+      self.state, out = stage.step(self.state, before)
+      self._book(out)
+      bar.update(int(out.steps))
+      finished = stage.done(self.env_steps)
+      evals = None
+      if stage.evaluates and (due(self.host["last_eval_step"], self.env_steps, int(self.config.eval.every))
+                              or self.env_steps >= total):
+        evals = self.evaluate()
+        bar.set_postfix_str(f"eval {np.mean(evals):.1f}")
+      if finished:
+        return self._finish(stage, evals)
+      if evals is not None or (not stop.set and stage.save_every
+                               and self._progress(stage) - self._progress_at_save >= stage.save_every):
+        self.save(evals)
+    if stop.set:
+      return False
+    return self._finish(stage, None)
+
+  def _finish(self, stage: Stage, evals) -> bool:
+    if stage.finish is not None:
+      self._write(stage.finish(self.state, self.env_steps))
+    names = [s.name for s in self._stages]
+    i = names.index(stage.name)
+    self.host["stage"] = names[i + 1] if i + 1 < len(names) else DONE
+    self.save(evals)
+    return True
+
+  def run(self) -> dict:
+    from tqdm import tqdm
+    cfg = self.config
+    desc = f"{self.write_summary()['variant']} x{len(self.seeds)}" if len(self.seeds) > 1 else None
+    with StopFlag() as stop, tqdm(total=int(cfg.train.total_steps), initial=self.env_steps, unit="step",
+                                  disable=not self.progress, dynamic_ncols=True, smoothing=0.05, desc=desc) as bar:
+      try:
+        for stage in self._stages:
+          if self.host["stage"] != stage.name:
+            continue
+          self._progress_at_save = self._progress(stage)
+          if not self._run_stage(stage, stop, bar):
+            break
+          bar.set_postfix_str(f"{stage.name} done")
+        if stop.set:
+          self.save()
+        summary = self.write_summary()
+      finally:
+        self._close()
+    return dict(summary, stopped=stop.set)
+
+  def _close(self) -> None:
+    try:
+      if getattr(self, "agent", None) is not None:
+        self.agent.close()
+    finally:
+      for writer in self.logs:
+        writer.close()
+      if self.checkpointer is not None:
+        self.checkpointer.close()
+
+
+def train(config, workdir: str, seeds: Optional[Sequence[int]] = None, progress: bool = True,
+          seed_exec: Optional[str] = None) -> dict:
+  """Runs (or resumes) `config` over `seeds` (default: config.seed alone) in `workdir`; returns its summary."""
+  from lfa_jax import agents
+  return Loop(agents.make_agent, config, workdir, seeds, progress, seed_exec).run()
