@@ -137,10 +137,6 @@ def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, d
   return state, metrics, (out.advantages, out.returns)
 
 
-# The old private names, until every caller uses the public ones.
-_rep_step, _ppo_step, _freeze = rep_step, ppo_step, rl.freeze_config
-
-
 class Learner:
   """The jitted update steps for one experiment config.
 

@@ -142,9 +142,6 @@ def make_update(config, seed_axis: str | None = None):
   return jax.jit(common.over_seeds(lambda s, r: update_step(s, r, cfg), seed_axis), donate_argnums=0)
 
 
-_update = update_step  # the old private name, until every caller uses update_step
-
-
 def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> nets.ActOutput:
   x = features(params, obs)
   dist = nets.policy(params, x)

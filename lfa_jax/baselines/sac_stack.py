@@ -338,9 +338,6 @@ def make_update(config, seed_axis: str | None = None):
   return jax.jit(common.over_seeds(lambda s, b: update_step(s, b, cfg), seed_axis), donate_argnums=0)
 
 
-_update = update_step  # the old private name, until every caller uses update_step
-
-
 # ----------------------------------------------------------------------------- acting
 
 
