@@ -18,12 +18,13 @@ train.seed_exec, 'auto' = loop on CPU, vmap on a GPU). Each variant has its own 
 `<workdir>/<variant>/` with `seed_<s>/metrics.jsonl` per seed and `summary.json` (its wall-clock). Running the same
 command again resumes: finished variants are skipped, an interrupted one continues from its
 latest checkpoint. Config overrides apply to every variant: `--config.train.total_steps=50000`.
-The orchestration is `lfa_jax.ablate`.
+The orchestration is `lfa_jax.run.ablate`.
 """
 
 from absl import app, flags, logging
 
-from lfa_jax import ablate, cli
+from lfa_jax.run import ablate
+from lfa_jax import cli
 from lfa_jax import config as config_lib
 
 _CONFIG = cli.define_config_flag()  # the LFA experiment every variant runs on

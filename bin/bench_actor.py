@@ -10,7 +10,7 @@ For each environment and worker count it prints
            with workers=0 the envs step on a background thread),
   pipe     the pipelined actor's steps/s with nobody training,
 and actor / raw ratios, with the share of the actor's wall time spent in
-act_fn, blocked on the workers, and busy inside env.step. The acting function is lfa_jax.learner.make_act_fn with
+act_fn, blocked on the workers, and busy inside env.step. The acting function is lfa_jax.agents.learner.make_act_fn with
 freshly initialised networks when it exists, else a stand-in of the same
 encoder cost; a "null" act_fn (random actions, no network) is run as well, so
 the actor's own overhead shows apart from the network's cost. Environments
@@ -28,10 +28,10 @@ import numpy as np
 from absl import app, flags
 
 from lfa_jax import cli
-from lfa_jax import networks as nets
-from lfa_jax.actor import Actor, to_env_actions
-from lfa_jax.networks import ActOutput
-from lfa_jax.vector import VectorEnv
+from lfa_jax.nets import networks as nets
+from lfa_jax.agents.actor import Actor, to_env_actions
+from lfa_jax.nets.networks import ActOutput
+from lfa_jax.envs.vector import VectorEnv
 
 LATENT = 32
 
@@ -106,20 +106,20 @@ NET_OVERRIDES = {}  # net.* fields set from the command line (--conv_impl, --com
 
 
 def real_act_fn(obs_shape, action_space, key):
-  """lfa_jax.learner.make_act_fn with freshly initialised networks, if the learner is there."""
+  """lfa_jax.agents.learner.make_act_fn with freshly initialised networks, if the learner is there."""
   from lfa_jax import config as config_lib
-  from lfa_jax import learner
-  from lfa_jax import networks as nets
+  from lfa_jax.agents import learner
+  from lfa_jax.nets import networks as nets
   config = config_lib.default_config()
   config.net.update(NET_OVERRIDES)
   params = nets.init(key, obs_shape, nets.ActionSpec.from_space(action_space), config)
-  return learner.make_act_fn(), params, f"lfa_jax.learner.make_act_fn ({config.net.conv_impl}, {config.net.compute_dtype})"
+  return learner.make_act_fn(), params, f"lfa_jax.agents.learner.make_act_fn ({config.net.conv_impl}, {config.net.compute_dtype})"
 
 
 def pick_act_fn(obs_shape, action_space, key, want: str):
   if want in ("auto", "real"):
     try:
-      from lfa_jax import learner
+      from lfa_jax.agents import learner
       if hasattr(learner, "make_act_fn"):
         return real_act_fn(obs_shape, action_space, key)
     except Exception as e:  # noqa: BLE001 - fall back, but say why

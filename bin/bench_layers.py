@@ -82,8 +82,8 @@ def _child(batch: int, channel: int, paths, what, repeats: int):
   import jax.numpy as jnp
   import numpy as np
 
-  from lfa_jax import layers
-  from lfa_jax import networks as nets
+  from lfa_jax.nets import layers
+  from lfa_jax.nets import networks as nets
 
   rng = np.random.default_rng(0)
   b, c = batch, channel

@@ -7,7 +7,7 @@
 
 The first lines name the CPU, its bf16-relevant flags, and say so when bf16 is not native
 (then the bf16 paths are emulated). With --plan it runs the run-length planner of
-bin/plan.py (`lfa_jax.bench.print_plan`) for --config instead of the path table.
+bin/plan.py (`lfa_jax.run.bench.print_plan`) for --config instead of the path table.
 
 Prints ms per `representation_update` (batch 256 replay pairs + `--policy_batch`
 rollout samples for the policy term) per path with the ratio to the naive flax
@@ -25,12 +25,13 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from lfa_jax import bench, cli
+from lfa_jax.run import bench
+from lfa_jax import cli
 from lfa_jax import config as config_lib
 from lfa_jax import hardware
-from lfa_jax import learner as learner_lib
-from lfa_jax import losses
-from lfa_jax import networks as nets
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
 
 PATHS = {  # name -> (conv_impl, compute_dtype)
     "flax-f32": ("flax", "float32"),

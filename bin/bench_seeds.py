@@ -54,7 +54,7 @@ _CHILD_EXEC = flags.DEFINE_string("child_exec", "loop", "Internal: the child's s
 
 def make_config(config, steps: int, overrides):
   """`config` at `steps` env steps per seed, without tensorboard or periodic checkpoints, with the `overrides`."""
-  from lfa_jax import plan
+  from lfa_jax.run import plan
   c = config.copy_and_resolve_references()
   c.train.total_steps = int(steps)
   c.log.tensorboard = False
@@ -66,14 +66,14 @@ def make_config(config, steps: int, overrides):
 
 
 def child(kind: str, workdir: str, seeds, seed_exec: str) -> None:
-  from lfa_jax import checkpoint as ckpt_lib
+  from lfa_jax.run import checkpoint as ckpt_lib
   from lfa_jax.run import loop
   config = ckpt_lib.load_config(Path(workdir) / "base")
   loop.train(config, workdir, seeds[:1] if kind == "single" else seeds, progress=False, seed_exec=seed_exec)
 
 
 def _run_child(kind: str, workdir: Path, config, seeds, seed_exec: str = "loop") -> float:
-  from lfa_jax import checkpoint as ckpt_lib
+  from lfa_jax.run import checkpoint as ckpt_lib
   workdir.mkdir(parents=True, exist_ok=True)
   ckpt_lib.write_config(workdir / "base", config)
   cmd = [sys.executable, str(HERE), "--child", kind, "--child_workdir", str(workdir),
@@ -89,7 +89,7 @@ def _run_child(kind: str, workdir: Path, config, seeds, seed_exec: str = "loop")
 
 def _split(metric_dirs, shared_learner: bool) -> dict:
   """env / actor / learner seconds summed from the runs' metrics.jsonl."""
-  from lfa_jax import metrics as metrics_lib
+  from lfa_jax.run import metrics as metrics_lib
   out = {"env": 0.0, "actor": 0.0, "learner": 0.0}
   for i, d in enumerate(metric_dirs):
     for r in metrics_lib.read_metrics(d):

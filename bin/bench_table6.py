@@ -125,9 +125,12 @@ def _act_timer(config, algo: str):
   import jax
   import jax.numpy as jnp
   import numpy as np
-  from lfa_jax import envs as envs_lib, learner as learner_lib, networks as nets
+  from lfa_jax import envs as envs_lib
+  from lfa_jax.agents import learner as learner_lib
+  from lfa_jax.nets import networks as nets
   from lfa_jax.agents import lfa
-  from lfa_jax.baselines import common, framestack
+  from lfa_jax.agents import stack
+  from lfa_jax.data import framestack
 
   env = envs_lib.make_env_fn(config)(0)
   space, frame_shape = env.action_space, tuple(env.observation_space.shape)
@@ -151,9 +154,9 @@ def _act_timer(config, algo: str):
       out = act(params, obs, prev_mu, prev_a, np.zeros(n, bool), jnp.float32(0.1), key)
       return np.asarray(out.action)
   else:
-    from lfa_jax.baselines import ppo_stack, sac_stack
+    from lfa_jax.agents import ppo_stack, sac_stack
     mod = ppo_stack if algo == "ppo_stack" else sac_stack
-    state = mod.build(config, common.stack_obs_shape(config), space)
+    state = mod.build(config, stack.stack_obs_shape(config), space)
     params = state.params
     counts = mod.param_counts(params)
     # sac_stack: single frames in the replay; ppo_stack: its rollout of T x N stacks.
@@ -267,7 +270,7 @@ def _read_return(workdir: str):
   """(mean, step, std, n) of the last eval/return_mean: of one run, or over the seeds of a
   bin/ablate.py variant folder (seeds.json; std with ddof=1, step the smallest)."""
   import numpy as np
-  from lfa_jax import metrics
+  from lfa_jax.run import metrics
   seeds_file = Path(workdir) / "seeds.json"
   runs = ([Path(workdir) / f"seed_{s}" for s in json.loads(seeds_file.read_text())["seeds"]]
           if seeds_file.exists() else [Path(workdir)])

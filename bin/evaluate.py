@@ -6,15 +6,16 @@
   python bin/evaluate.py --workdir runs/ablate/joint --seed_index 2   # one seed of a multi-seed run
 
 Needs only the workdir: its config.json and checkpoints/ (or params/, the exported
-params without optimiser state; see `lfa_jax.export`). Seeds default to the run's
+params without optimiser state; see `lfa_jax.run.export`). Seeds default to the run's
 'report' set (--seed_set), which never overlaps the training seeds nor the 'select'
 seeds on which the in-training evaluations chose the best checkpoint; the printed line
-and the --out JSON (seed_set, seeds) say which set was used. `lfa_jax.evaluate` does it.
+and the --out JSON (seed_set, seeds) say which set was used. `lfa_jax.run.evaluate` does it.
 """
 
 from absl import app, flags
 
-from lfa_jax import cli, evaluate
+from lfa_jax import cli
+from lfa_jax.run import evaluate
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir, or a folder written by export.", required=True)
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint number (default: the best by eval return, else the latest).")

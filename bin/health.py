@@ -6,14 +6,15 @@
 
 Prints KL (total), active units, the share of the mean-frame-to-perfect NLL gap that the
 reconstruction closes (at z = mu and at a posterior sample), pixel R^2 and the predictor's
-error against copying the latent (lfa_jax/health.py defines each). The grid shows frames,
+error against copying the latent (lfa_jax/analysis/health.py defines each). The grid shows frames,
 their reconstructions, the next frames and the decoded predictions of them.
-`lfa_jax.diagnose.workdir_health` does it.
+`lfa_jax.analysis.diagnose.workdir_health` does it.
 """
 
 from absl import app, flags
 
-from lfa_jax import cli, diagnose
+from lfa_jax import cli
+from lfa_jax.analysis import diagnose
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir or exported folder.", required=True)
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint to measure (default: best, else latest).")

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Expected wall-clock of a config's Stage 1 and Stage 2 on this machine (lfa_jax.plan).
+"""Expected wall-clock of a config's Stage 1 and Stage 2 on this machine (lfa_jax.run.plan).
 
   python bin/plan.py --config configs/takecover_cpu.py
   python bin/plan.py --config configs/takecover_cpu.py --set train.rep_every=100 --repeats 2
@@ -7,14 +7,15 @@
 Measures one pretrain_step, representation_update, ppo_update and acting call at the
 config's sizes, and a random chunk and a policy rollout through the config's envs, then
 sums them over the config's schedule. `bin/bench_learner.py --plan` runs the same
-(`lfa_jax.bench.print_plan`).
+(`lfa_jax.run.bench.print_plan`).
 """
 
 import logging
 
 from absl import app, flags
 
-from lfa_jax import bench, cli
+from lfa_jax.run import bench
+from lfa_jax import cli
 
 _CONFIG = cli.define_config_flag(required=False)
 _SET = flags.DEFINE_multi_string("set", [], "Config override KEY=VALUE, repeatable (as --config.KEY=VALUE).")

@@ -8,12 +8,13 @@
 
 The first argument is the figure (curves, grid, latents, rep), the rest are workdirs.
 Curves: one line per workdir (thin) and, with several, their mean with a 95% t confidence band
-over workdirs at common steps. The figures are `lfa_jax.plots`.
+over workdirs at common steps. The figures are `lfa_jax.analysis.plots`.
 """
 
 from absl import flags
 
-from lfa_jax import cli, plots
+from lfa_jax import cli
+from lfa_jax.analysis import plots
 
 _OUT = flags.DEFINE_string("out", None, "PNG to write.", required=True)
 _KEY = flags.DEFINE_string("key", "eval/return_mean", "Metric for curves.")

@@ -4,8 +4,8 @@
 Each setting is a list of config overrides applied to `--config`; every setting trains a
 fresh VAE + predictor with `pretrain_step` for `--updates` batches of replay pairs drawn
 from the same random-policy frames, and is measured on the same held-out frames
-(`lfa_jax.health`) every `--every` updates. Prints one table and writes JSON
-(`lfa_jax.diagnose.stage1_levers`).
+(`lfa_jax.analysis.health`) every `--every` updates. Prints one table and writes JSON
+(`lfa_jax.analysis.diagnose.stage1_levers`).
 
   python bin/rep_levers.py --config configs/takecover_cpu.py --updates 300 --every 100 \
       --setting base: --setting gauss:loss.recon=gaussian \
@@ -16,7 +16,8 @@ import sys
 
 from absl import app, flags
 
-from lfa_jax import cli, diagnose
+from lfa_jax import cli
+from lfa_jax.analysis import diagnose
 
 _CONFIG = cli.define_config_flag(required=False)
 _SETTING = flags.DEFINE_multi_string("setting", ["base:"], "name:key=value,key=value overrides of one setting.")

@@ -9,7 +9,7 @@ Each root is a bin/ablate.py --workdir of one environment; its variant folders a
 variants (joint, nodp, rnn_pred, fixedrep) and the frame-stack baselines (ppo_stack,
 sac_stack). `ablations.md` (Table 4) has the LFA variants, `baselines.md` (Table 5) LFA
 (joint) and the baselines; each is written when it has a row besides joint. What each table
-holds, and how a seed without a finished run is treated: `lfa_jax.report`.
+holds, and how a seed without a finished run is treated: `lfa_jax.analysis.report`.
 
 A missing seed stops the report (exit status 1) and is named, unless --allow_missing, in which
 case the seeds present are reported, the missing ones named, and only seeds both rows have paired.
@@ -17,7 +17,8 @@ case the seeds present are reported, the missing ones named, and only seeds both
 
 from absl import flags
 
-from lfa_jax import cli, report
+from lfa_jax import cli
+from lfa_jax.analysis import report
 
 _OUT = flags.DEFINE_string("out", None, "Output folder (default: results/<env>; needed for several envs).")
 _VARIANTS = flags.DEFINE_list("variants", None, "Comma-separated subset (default: every variant folder).")

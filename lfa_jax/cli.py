@@ -27,7 +27,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from lfa_jax import config as config_lib
-from lfa_jax.checkpoint import CheckpointError
+from lfa_jax.run.checkpoint import CheckpointError
 
 # Flags defined by the functions below are attributed to their caller (the script), not to this module.
 flags.disclaim_key_flags()

@@ -18,7 +18,7 @@ from typing import Any, Mapping, Optional
 import ml_collections
 from absl import flags as absl_flags
 
-from lfa_jax import layers
+from lfa_jax.nets import layers
 
 # A flag that `config_flag` defines belongs to the script that calls it (its --help lists it), not to this module.
 absl_flags.disclaim_key_flags()
@@ -42,7 +42,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.seed = 0
   # Ablation variant: joint (full LFA), nodp, rnn_pred or fixedrep.
   c.variant = "joint"
-  # Algorithm: 'lfa' (this agent), or the frame-stack baselines 'ppo_stack' / 'sac_stack' (lfa_jax/baselines).
+  # Algorithm: 'lfa' (this agent), or the frame-stack baselines 'ppo_stack' / 'sac_stack' (lfa_jax/agents).
   c.algo = "lfa"
 
   c.env = ml_collections.ConfigDict()

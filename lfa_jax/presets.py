@@ -163,11 +163,11 @@ _VARIANT_DOCS = {
 _ALGO_DOCS = {
     "lfa": "the Latent Field Agent (the default)",
     "ppo_stack": ("PPO on 4 stacked frames: LFA's encoder CNN with the stack as input channels, trained end "
-                  "to end by the PPO loss (LFA's PPO hyperparameters), no VAE (lfa_jax/baselines/ppo_stack.py)"),
+                  "to end by the PPO loss (LFA's PPO hyperparameters), no VAE (lfa_jax/agents/ppo_stack.py)"),
     "sac_stack": ("SAC on 4 stacked frames with LFA's encoder CNN: replay of train.replay_capacity "
                   "transitions (single uint8 frames), twin critics with Polyak targets, automatic entropy "
                   "tuning; discrete SAC on ViZDoom and the toy task, tanh-squashed Gaussian actions on "
-                  "CarRacing (lfa_jax/baselines/sac_stack.py)"),
+                  "CarRacing (lfa_jax/agents/sac_stack.py)"),
 }
 
 

@@ -11,12 +11,17 @@ Each case is a short fixed-seed run on the toy env in a fresh temporary workdir,
 subprocess of its own (so a case gives the same numbers alone as in the full set, and its
 wall-clock includes its compiles):
 
-  lfa_joint        configs/smoke.py, seed 0, lfa_jax.trainer.train
+  lfa_joint        preset smoke, seed 0
   lfa_rnn_pred     the same with variant rnn_pred
-  ppo_stack        configs/smoke_ppo_stack.py, lfa_jax.baselines.train
-  sac_stack        configs/smoke_sac_stack.py, lfa_jax.baselines.train
-  lfa_multiseed    configs/smoke.py, seeds 0 and 1, lfa_jax.multiseed.train(seed_exec="loop")
-  ppo_stack_seeds  configs/smoke_ppo_stack.py, seeds 0 and 1, lfa_jax.baselines.train_seeds(seed_exec="loop")
+  ppo_stack        preset smoke,ppo_stack, seed 0
+  sac_stack        preset smoke,sac_stack, seed 0
+  lfa_multiseed    preset smoke, seeds 0 and 1 (seed_exec "loop")
+  ppo_stack_seeds  preset smoke,ppo_stack, seeds 0 and 1 (seed_exec "loop")
+
+The reference (results/behaviour/reference.json) was recorded at fa39f1b with the three
+training loops of that time (trainer.train, multiseed.train, baselines.train and
+baselines.train_seeds, which kept one workdir per baseline seed); the cases now run
+through `lfa_jax.run.loop.train`.
 
 The configs are shrunk (`SHRINK_*` below) but keep Stage 1 (collection and pre-training)
 and Stage 2 rollouts with representation updates for LFA, and at least one evaluation
@@ -52,7 +57,7 @@ configs' defaults cannot make the reference timing-dependent:
 * train.actor_mode "sync": each rollout is acted entirely with the params it is given.
   In "pipelined" mode the actor thread starts rollout k with whatever params it holds
   then (update k-1 or k), so which params act depends on thread timing (read from
-  lfa_jax/actor.py; not measured here).
+  lfa_jax/agents/actor.py; not measured here).
 * train.env_workers 0: the envs step in the learner's process (the actor's env thread
   only overlaps the two env groups; each env's sequence is the same). With worker
   processes, a worker that is slow enough to be taken for hung is restarted with a fresh
@@ -126,7 +131,7 @@ def make_config(name: str, overrides: dict, **extra):
 
 
 def _latest_step(workdir) -> int:
-  from lfa_jax import checkpoint as ckpt_lib
+  from lfa_jax.run import checkpoint as ckpt_lib
   checkpointer = ckpt_lib.Checkpointer(workdir, create=False)
   try:
     return checkpointer.latest_step()
@@ -135,71 +140,31 @@ def _latest_step(workdir) -> int:
 
 
 # -- run(workdir) -> seeds -------------------------------------------------------------
+# Every case trains through the one training loop (lfa_jax.run.loop) into the one workdir
+# layout (lfa_jax.run.layout); the reference was recorded with the loops it replaced.
 
-def run_lfa(variant: str):
+def run_case(name: str, shrink: dict, seeds=(0,), **extra):
   def run(workdir):
-    from lfa_jax import trainer
-    config = make_config("smoke", SHRINK_LFA, variant=variant, seed=0)
-    trainer.train(config, workdir, progress=False)
-    return [0]
+    from lfa_jax.run import loop
+    config = make_config(name, shrink, seed=seeds[0], **extra)
+    loop.train(config, workdir, list(seeds), progress=False, seed_exec="loop")
+    return list(seeds)
   return run
-
-
-def run_baseline(name: str, shrink: dict):
-  def run(workdir):
-    from lfa_jax import baselines
-    config = make_config(name, shrink, seed=0)
-    baselines.train(config, workdir, progress=False)
-    return [0]
-  return run
-
-
-def run_lfa_multiseed(workdir):
-  from lfa_jax import multiseed
-  multiseed.train(make_config("smoke", SHRINK_LFA), list(SEEDS), workdir, progress=False, seed_exec="loop")
-  return list(SEEDS)
-
-
-def run_ppo_stack_seeds(workdir):
-  from lfa_jax import baselines
-  baselines.train_seeds(make_config("smoke_ppo_stack", SHRINK_PPO_STACK), list(SEEDS), workdir, progress=False,
-                        seed_exec="loop")
-  return list(SEEDS)
 
 
 # -- metrics files: (workdir, seeds) -> {seed: path} ------------------------------------
 
-def metrics_single(workdir, seeds):
-  return {seeds[0]: Path(workdir) / "metrics.jsonl"}
-
-
 def metrics_per_seed(workdir, seeds):
-  return {s: Path(workdir) / f"seed_{s}" / "metrics.jsonl" for s in seeds}
+  from lfa_jax.run import layout
+  return {s: layout.metrics_path(workdir, s) for s in seeds}
 
 
 # -- final params: (workdir, seeds) -> {seed: params pytree}, from the LATEST checkpoint --
 
-def params_lfa_single(workdir, seeds):
-  from lfa_jax import export
-  return {seeds[0]: export.load_agent(workdir, step=_latest_step(workdir)).params}
-
-
-def params_lfa_multiseed(workdir, seeds):
-  from lfa_jax import multiseed
+def params_latest(workdir, seeds):
+  from lfa_jax.run import layout
   step = _latest_step(workdir)
-  return {s: multiseed.load_seed_agent(workdir, i, step=step).params for i, s in enumerate(seeds)}
-
-
-def params_baseline(algo: str, per_seed: bool):
-  def load(workdir, seeds):
-    from lfa_jax import baselines
-    mod = baselines.module(algo)
-    out = {}
-    for s in seeds:
-      wd = Path(workdir) / f"seed_{s}" if per_seed else Path(workdir)
-      out[s] = mod.load(wd, _latest_step(wd))[1]
-    return out
-  return load
+  return {s: layout.load_params(workdir, i, step)[1] for i, s in enumerate(seeds)}
 
 
 class Case(NamedTuple):
@@ -209,14 +174,12 @@ class Case(NamedTuple):
 
 
 CASES: dict[str, Case] = {
-    "lfa_joint": Case(run_lfa("joint"), metrics_single, params_lfa_single),
-    "lfa_rnn_pred": Case(run_lfa("rnn_pred"), metrics_single, params_lfa_single),
-    "ppo_stack": Case(run_baseline("smoke_ppo_stack", SHRINK_PPO_STACK), metrics_single,
-                      params_baseline("ppo_stack", per_seed=False)),
-    "sac_stack": Case(run_baseline("smoke_sac_stack", SHRINK_SAC_STACK), metrics_single,
-                      params_baseline("sac_stack", per_seed=False)),
-    "lfa_multiseed": Case(run_lfa_multiseed, metrics_per_seed, params_lfa_multiseed),
-    "ppo_stack_seeds": Case(run_ppo_stack_seeds, metrics_per_seed, params_baseline("ppo_stack", per_seed=True)),
+    "lfa_joint": Case(run_case("smoke", SHRINK_LFA, variant="joint"), metrics_per_seed, params_latest),
+    "lfa_rnn_pred": Case(run_case("smoke", SHRINK_LFA, variant="rnn_pred"), metrics_per_seed, params_latest),
+    "ppo_stack": Case(run_case("smoke,ppo_stack", SHRINK_PPO_STACK), metrics_per_seed, params_latest),
+    "sac_stack": Case(run_case("smoke,sac_stack", SHRINK_SAC_STACK), metrics_per_seed, params_latest),
+    "lfa_multiseed": Case(run_case("smoke", SHRINK_LFA, SEEDS), metrics_per_seed, params_latest),
+    "ppo_stack_seeds": Case(run_case("smoke,ppo_stack", SHRINK_PPO_STACK, SEEDS), metrics_per_seed, params_latest),
 }
 
 # ============================================================================= recording one case

@@ -11,8 +11,8 @@ python bin/plot.py curves "$run" --out "$out/curve.png" --title "Take Cover, pre
 python bin/plot.py curves "$run" --out "$out/train_curve.png" --key train/episode_return --title "Take Cover training episodes"
 python - "$run" "$out" <<'PY'
 import sys
-from lfa_jax import export
-from lfa_jax import checkpoint as c
+from lfa_jax.run import export
+from lfa_jax.run import checkpoint as c
 ck = c.Checkpointer(sys.argv[1], create=False); last = ck.latest_step(); ck.close()
 export.export_params(sys.argv[1], sys.argv[2], step=last)  # the final params, not the best-by-eval
 PY

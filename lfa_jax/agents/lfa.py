@@ -23,7 +23,7 @@ across whole episodes.
 Every seed has its own envs (`run.seeds.train_env_seed`), its own `Actor` (all
 share one jitted act function), replay buffer and numpy Generator, so seed s of a
 multi-seed run is a run of seed s alone. The representation health figures
-(`lfa_jax.health`, `rep/*`) are logged at the end of Stage 1 and with every evaluation.
+(`lfa_jax.analysis.health`, `rep/*`) are logged at the end of Stage 1 and with every evaluation.
 """
 
 from __future__ import annotations
@@ -35,15 +35,15 @@ from typing import Optional, Sequence
 import jax
 import numpy as np
 
-from lfa_jax import actor as actor_lib
+from lfa_jax.agents import actor as actor_lib
 from lfa_jax import envs as envs_lib
-from lfa_jax import evaluation
-from lfa_jax import health as health_lib
-from lfa_jax import learner as learner_lib
-from lfa_jax import losses
-from lfa_jax import networks as nets
+from lfa_jax.run import evaluation
+from lfa_jax.analysis import health as health_lib
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
 from lfa_jax import rl
-from lfa_jax.replay import ReplayBuffer
+from lfa_jax.data.replay import ReplayBuffer
 from lfa_jax.run import loop
 from lfa_jax.run import seeds as seeds_lib
 

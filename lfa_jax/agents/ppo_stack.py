@@ -1,33 +1,184 @@
-"""`ppo_stack` in the training loop: a rollout of num_envs x rollout_len steps per seed, then one PPO update.
+"""`ppo_stack`: PPO on k stacked frames with LFA's CNN trained end to end by the PPO loss; no VAE.
 
-The networks, loss and update are `lfa_jax.baselines.ppo_stack`'s: LFA's CNN on k
-stacked frames, trained end to end by the PPO loss; continuous actions get LFA's
-exploration noise, and logp is the density under the behaviour distribution.
+Networks: `stack.features` (LFA's Encoder on the stack, its 2D-wide head as the
+feature) shared by LFA's actor and critic MLPs, in a `networks.Params` whose
+decoder, predictor and Q head are None, so `networks.policy / value / sample /
+log_prob` and `losses.ppo_loss` apply unchanged. The encoder is trained by the
+whole PPO loss (surrogate + value + entropy) on every minibatch.
+
+Hyperparameters are SPEC's PPO ones (config.loss / config.optim / config.train):
+clip 0.2, value 0.5, entropy 0.01, GAE 0.99 / 0.95, 10 epochs, minibatch 64, one
+AdamW(3e-4, 0.9, 0.999, wd 1e-5) with global-norm clipping 1.0 over all params,
+rewards scaled by loss.reward_scale inside the learner. Continuous actions get
+the same exploration noise as LFA (train.noise_start -> noise_end, linear),
+added to the policy's sample; as in LFA, logp is the density of that (unclipped)
+action under the behaviour distribution N(loc, std^2 + noise^2), and the PPO loss
+takes the new logp under the same noise (stored per sample).
+
+The update is `rl.ppo_update`, LFA's PPO update, with the loss `stack_ppo_loss` over
+all params: each minibatch's x is its frame stacks, which the encoder turns into the
+policy input inside the loss.
 """
 
 from __future__ import annotations
 
+import functools
 import time
-from typing import Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
-from lfa_jax import learner as learner_lib
+from lfa_jax import envs as envs_lib
+from lfa_jax import hardware
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
 from lfa_jax import rl
-from lfa_jax.agents import stack
-from lfa_jax.baselines import ppo_stack as core
 from lfa_jax.run import loop
 from lfa_jax.run import seeds as seeds_lib
+from lfa_jax.agents import stack
 
-ALGO = core.ALGO
+ALGO = "ppo_stack"
+
+
+@struct.dataclass
+class PPOState:
+  params: nets.Params
+  opt_state: Any
+  key: jax.Array
+  updates: jax.Array         # ppo_update calls applied
+  nonfinite_steps: jax.Array  # minibatch steps skipped for a non-finite loss or gradient
+
+
+class StackRollout(NamedTuple):
+  """Time-major [T, N]: obs u8[T, N, H, W, kC]; actions [T, N] | [T, N, A]; the rest f32 [T, N]; last_value [N].
+
+  rewards include the bootstrap gamma * V(final stack) at truncations (already scaled);
+  discounts are gamma * (1 - done). noise_std [T, N]: the exploration noise std of each
+  action (see `losses.PPOBatch`); None: no noise. mask [T, N]: 0 at steps lost to an env
+  crash (their reward is their own value, so their advantage is 0 and the step before
+  bootstraps from it), left out of the loss; None: all count.
+  """
+  obs: jax.Array
+  actions: jax.Array
+  logp: jax.Array
+  values: jax.Array
+  rewards: jax.Array
+  discounts: jax.Array
+  last_value: jax.Array
+  noise_std: Any = None
+  mask: Any = None
+
+
+def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> nets.NetSpec:
+  net = config.net
+  stack.encoder_module(config, obs_shape)  # checks the shape
+  return nets.NetSpec(
+      obs_shape=tuple(int(s) for s in obs_shape), action=action_spec, latent_dim=int(net.latent_dim),
+      channels=tuple(int(c) for c in net.channels), hidden=int(net.hidden), conv_impl=net.conv_impl,
+      compute_dtype=hardware.resolve_compute_dtype(net.compute_dtype),
+      use_predictor=True,  # policy_input_dim = 2 D, the feature width
+      q_head=False, init_log_std=float(net.init_log_std), init_action_mean=nets.init_action_mean(net, action_spec))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def init_params(key: jax.Array, spec: nets.NetSpec) -> nets.Params:
+  k_enc, k_act, k_crit = jax.random.split(key, 3)
+  modules = nets.modules(spec)
+  x = jnp.zeros((1, spec.policy_input_dim), jnp.float32)
+  return nets.Params(
+      encoder=modules["encoder"].init(k_enc, jnp.zeros((1, *spec.obs_shape), jnp.float32))["params"],
+      decoder=None, predictor=None,
+      actor=modules["actor"].init(k_act, x)["params"],
+      critic=modules["critic"].init(k_crit, x)["params"],
+      q=None, spec=spec)
+
+
+def features(params: nets.Params, obs: jax.Array) -> jax.Array:
+  """u8 [B, H, W, kC] -> [B, 2D]."""
+  if tuple(obs.shape[1:]) != params.spec.obs_shape:
+    raise ValueError(f"stacks must have shape [B, {', '.join(map(str, params.spec.obs_shape))}], got {obs.shape}")
+  return stack.features(nets.modules(params.spec)["encoder"], params.encoder, obs)
+
+
+def init_state(key: jax.Array, params: nets.Params, config) -> PPOState:
+  zero = lambda: jnp.zeros((), jnp.int32)
+  opt = learner_lib.make_optimizer(config["optim"])
+  return PPOState(params=params, opt_state=opt.init(params), key=key, updates=zero(), nonfinite_steps=zero())
+
+
+def build(config, obs_shape, action_space) -> PPOState:
+  key = jax.random.PRNGKey(int(config.seed))
+  k_init, k_learner = jax.random.split(key)
+  spec = make_spec(obs_shape, nets.ActionSpec.from_space(action_space), config)
+  return init_state(k_learner, init_params(k_init, spec), config)
+
+
+def stack_ppo_loss(params: nets.Params, batch: losses.PPOBatch, loss_cfg: Mapping[str, Any]):
+  """losses.ppo_loss on a batch whose x is frame stacks u8 [M, H, W, kC], made the policy input by the encoder."""
+  return losses.ppo_loss_from_config(params, batch._replace(x=features(params, batch.x)), loss_cfg)
+
+
+def update_step(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
+  """One PPO update (`rl.ppo_update` on `stack_ppo_loss`) of all params on a rollout; `config` frozen."""
+  loss_cfg, train_cfg = config["loss"], config["train"]
+  key, k_perm = jax.random.split(state.key)
+  out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg), learner_lib.make_optimizer(config["optim"]),
+                      state.params, state.opt_state, k_perm, rollout.obs, rollout, lam=loss_cfg["lam"],
+                      epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"])
+  metrics = dict(out.metrics, **{"ppo/grad_norm": out.grad_norm, "nonfinite": out.skipped,
+                                 "ppo/advantage_mean": jnp.mean(out.advantages)})
+  state = state.replace(params=out.params, opt_state=out.opt_state, key=key, updates=state.updates + 1,
+                        nonfinite_steps=state.nonfinite_steps + out.skipped)
+  return state, metrics
+
+
+def make_update(config, seed_axis: str | None = None):
+  """Jitted `update(state, rollout) -> (state, metrics)`, the state donated.
+
+  seed_axis 'vmap' or 'map' (`lax.map`): states, rollouts and metrics carry a leading seed axis.
+  """
+  cfg = rl.freeze_config(config)
+  return jax.jit(stack.over_seeds(lambda s, r: update_step(s, r, cfg), seed_axis), donate_argnums=0)
+
+
+def _act(params: nets.Params, obs, noise_scale, key, deterministic: bool) -> nets.ActOutput:
+  x = features(params, obs)
+  dist = nets.policy(params, x)
+  if deterministic:
+    action = nets.mode(dist)
+  else:
+    k_sample, k_noise = jax.random.split(key)
+    action = nets.sample(dist, k_sample)
+    if not dist.discrete:
+      action = action + noise_scale * jax.random.normal(k_noise, action.shape)
+  noise = None if deterministic or dist.discrete else noise_scale  # logp under the behaviour distribution
+  return nets.ActOutput(action, nets.log_prob(dist, action, noise), nets.value(params, x))
+
+
+act = jax.jit(functools.partial(_act, deterministic=False))
+_act_det = jax.jit(functools.partial(_act, deterministic=True))
+
+
+def act_deterministic(params: nets.Params, obs) -> jax.Array:
+  return _act_det(params, obs, jnp.float32(0.0), jax.random.PRNGKey(0)).action  # the key is unused
+
+
+def param_counts(params: nets.Params) -> dict:
+  return nets.param_counts(params)
+
+
+# ----------------------------------------------------------------------------- in the training loop
+
 STAGE = "train"
 
 
 def build_state(config):
   """A fresh single-seed train state of `config` (for restoring a checkpoint)."""
-  from lfa_jax.baselines import common
-  return core.build(config, common.stack_obs_shape(config), common.action_space_of(config))
+  return build(config, stack.stack_obs_shape(config), envs_lib.action_space_of(config))
 
 
 class Agent:
@@ -42,13 +193,13 @@ class Agent:
     self.configs = [seeds_lib.seed_config(config, s) for s in seeds]
     self.n = len(self.configs)
     cfg = rl.freeze_config(config)
-    self.steps = seeds_lib.SeedSteps(self.n, seed_exec, update=lambda s, r: core.update_step(s, r, cfg))
+    self.steps = seeds_lib.SeedSteps(self.n, seed_exec, update=lambda s, r: update_step(s, r, cfg))
     self.runs = stack.make_seeds(self.configs)
     self.host = {"iterations": 0}
 
   def init_state(self):
     run = self.runs[0]
-    state = seeds_lib.stack([core.build(c, run.obs_shape, run.vec.single_action_space) for c in self.configs])
+    state = seeds_lib.stack([build(c, run.obs_shape, run.vec.single_action_space) for c in self.configs])
     for r in self.runs:
       r.reset()
     return state
@@ -62,7 +213,7 @@ class Agent:
     return seeds_lib.unstack(state.params, self.n)
 
   def evaluate(self, state, seed_set: str = "select") -> list[np.ndarray]:
-    return [run.evaluate(core.act_deterministic, p, seed_set) for run, p in zip(self.runs, self.params(state))]
+    return [run.evaluate(act_deterministic, p, seed_set) for run, p in zip(self.runs, self.params(state))]
 
   def on_evaluate(self, state, env_steps: int) -> list[dict]:
     return [{} for _ in self.runs]
@@ -89,7 +240,7 @@ class Agent:
     t = self.config.train
     return learner_lib.noise_scale(env_steps, t.total_steps, t.noise_start, t.noise_end)
 
-  def _collect(self, run: stack.StackSeed, params, noise, key) -> core.StackRollout:
+  def _collect(self, run: stack.StackSeed, params, noise, key) -> StackRollout:
     cfg = self.config
     t_len, n = int(cfg.train.rollout_len), int(cfg.train.num_envs)
     gamma, scale = float(cfg.loss.gamma), float(cfg.loss.reward_scale)
@@ -100,14 +251,14 @@ class Agent:
     mask = np.ones((t_len, n), np.float32)
     for t in range(t_len):
       key, k_act = jax.random.split(key)
-      out = core.act(params, run.stacks, noise, k_act)
+      out = act(params, run.stacks, noise, k_act)
       a = np.asarray(out.action)
       obs[t], actions[t], logp[t], values[t] = run.stacks, a, np.asarray(out.logp), np.asarray(out.value)
       res, final = run.env_step(a)
       cut = res.truncated & ~res.terminated
       r = res.reward * scale
       if cut.any():  # bootstrap a truncation from the value of its true final stack
-        r = r + gamma * np.asarray(core.act(params, final, noise, k_act).value) * cut
+        r = r + gamma * np.asarray(act(params, final, noise, k_act).value) * cut
       # A crash loses the step's transition: advantage 0 (the step before bootstraps from this
       # stack's value) and out of the loss. A truncation here would add (gamma - 1) V.
       r = np.where(res.crashed, values[t], r)
@@ -115,9 +266,9 @@ class Agent:
       rewards[t] = r
       discounts[t] = gamma * (1.0 - (res.terminated | res.truncated | res.crashed))
     key, k_last = jax.random.split(key)
-    last_value = np.asarray(core.act(params, run.stacks, noise, k_last).value)
+    last_value = np.asarray(act(params, run.stacks, noise, k_last).value)
     noise_std = np.full((t_len, n), 0.0 if spec.discrete else noise, np.float32)
-    return core.StackRollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
+    return StackRollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
 
   def _iteration(self, state, env_steps: int):
     tick = time.perf_counter()

@@ -1,9 +1,13 @@
-"""What the frame-stack baselines share in the loop: each seed's envs and frame stacks, and their evaluation.
+"""What the frame-stack baselines (ppo_stack, sac_stack) share: the stack encoder, each seed's envs and stacks.
 
-The CNN is LFA's encoder with the k-frame stack as input channels (see
-`lfa_jax.baselines.common`); envs are seeded as LFA's (`run.seeds.train_env_seed`),
-and evaluation runs on LFA's evaluation seeds, so the baselines and LFA see the
-same episodes.
+The CNN is LFA's `networks.Encoder` (the same ConvDown stack, conv_impl and
+compute_dtype) with the k-frame stack as input channels. Its Dense head has the
+same width as LFA's (2 D: LFA's mu and log-variance), and the baselines use that
+whole 2D-vector as the feature, so their actor and critic MLPs see an input as
+wide as LFA's x_t = [mu_t, zhat_t].
+
+Envs are seeded as LFA's (`run.seeds.train_env_seed`), and evaluation runs on LFA's
+evaluation seeds, so the baselines and LFA see the same episodes.
 """
 
 from __future__ import annotations
@@ -11,14 +15,44 @@ from __future__ import annotations
 import functools
 from typing import Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from lfa_jax import envs as envs_lib
-from lfa_jax import evaluation
-from lfa_jax import networks as nets
-from lfa_jax.baselines import framestack
+from lfa_jax import hardware
+from lfa_jax.run import evaluation
+from lfa_jax.nets import networks as nets
+from lfa_jax.data import framestack
 from lfa_jax.run import seeds as seeds_lib
-from lfa_jax.vector import VectorEnv
+from lfa_jax.envs.vector import VectorEnv
+
+
+def stack_obs_shape(config) -> tuple:
+  """[H, W, k * C] of this config's stacked observations."""
+  info = envs_lib.env_info(config.env_name, **envs_lib.env_options(config))
+  return framestack.stacked_shape(info.obs_shape, int(config.env.frame_stack))
+
+
+def encoder_module(config, obs_shape) -> nets.Encoder:
+  net = config.net
+  channels = tuple(int(c) for c in net.channels)
+  stride = 2 ** len(channels)
+  if len(obs_shape) != 3 or obs_shape[0] != obs_shape[1] or obs_shape[0] % stride:
+    raise ValueError(f"stacked observations must be [H, H, C] with H divisible by {stride}, got {obs_shape}")
+  return nets.Encoder(channels, int(net.latent_dim), net.conv_impl,
+                      jnp.dtype(hardware.resolve_compute_dtype(net.compute_dtype)))
+
+
+def features(encoder: nets.Encoder, enc_params, obs: jax.Array) -> jax.Array:
+  """u8 [B, H, W, k*C] (or float in [0, 1]) -> the encoder's 2D-wide head output [B, 2D]."""
+  x = obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs.astype(jnp.float32)
+  mu, logvar = encoder.apply({"params": enc_params}, x)
+  return jnp.concatenate([mu, logvar], axis=-1)
+
+
+def tree_size(tree) -> int:
+  return int(sum(np.size(x) for x in jax.tree_util.tree_leaves(tree))) if tree is not None else 0
 
 
 class StackSeed:

@@ -21,8 +21,8 @@ import os
 from pathlib import Path
 from typing import Optional
 
-from lfa_jax import checkpoint as ckpt_lib
-from lfa_jax import metrics as metrics_lib
+from lfa_jax.run import checkpoint as ckpt_lib
+from lfa_jax.run import metrics as metrics_lib
 
 SEEDS_FILE = "seeds.json"
 SUMMARY_FILE = "summary.json"

@@ -14,7 +14,7 @@ and evaluates its policy. The loop owns everything around that, written once:
 * logs: each seed's metrics.jsonl (episode returns included), cut back to the
   restored checkpoint on resume; summary.json;
 * checkpoints: the stacked state, the host counters of the loop and the agent,
-  every seed's numpy Generator and replay (`lfa_jax.checkpoint`, atomic, verified);
+  every seed's numpy Generator and replay (`lfa_jax.run.checkpoint`, atomic, verified);
 * the workdir layout of `lfa_jax.run.layout`.
 
 Nothing is written to the workdir until the agent (its envs and networks) is built:
@@ -32,11 +32,11 @@ from typing import Any, Callable, NamedTuple, Optional, Protocol, Sequence
 import jax
 import numpy as np
 
-from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
-from lfa_jax import evaluation
+from lfa_jax.run import evaluation
 from lfa_jax import hardware
-from lfa_jax import metrics as metrics_lib
+from lfa_jax.run import metrics as metrics_lib
 from lfa_jax.run import layout
 from lfa_jax.run import seeds as seeds_lib
 

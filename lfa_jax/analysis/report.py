@@ -1,4 +1,4 @@
-"""The paper's Table 4 (ablations) and Table 5 (baselines), with the statistics of its section 5.2, from `lfa_jax.ablate` folders.
+"""The paper's Table 4 (ablations) and Table 5 (baselines), with the statistics of its section 5.2, from `lfa_jax.run.ablate` folders.
 
 Each root is an ablation folder (bin/ablate.py --workdir) of one environment; its variant folders are LFA's
 variants (joint, nodp, rnn_pred, fixedrep) and the frame-stack baselines (ppo_stack,
@@ -9,7 +9,7 @@ trainers write at train.total_steps), mean +- std (ddof=1) over seeds, the 95% t
 the mean, the IQM with a 95% stratified-bootstrap interval, and the training wall-clock (all
 its seeds in one process). Against `joint`: paired t-tests by seed with Bonferroni correction
 over the rows compared in that table, the 95% t interval of the mean difference and Cohen's d
-(paired, d_z). See `lfa_jax.stats`.
+(paired, d_z). See `lfa_jax.analysis.stats`.
 
 A seed without a finished run (no metrics, or its last evaluation before train.total_steps)
 is missing. The report then stops and names the missing seeds, unless `allow_missing`, in
@@ -27,8 +27,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from lfa_jax import metrics as metrics_lib
-from lfa_jax import stats
+from lfa_jax.run import metrics as metrics_lib
+from lfa_jax.analysis import stats
 
 KEY = "eval/return_mean"
 REFERENCE = "joint"

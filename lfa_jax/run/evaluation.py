@@ -5,7 +5,7 @@ Evaluation seeds come in two disjoint sets per run (seed s, eval.seed_offset O):
             the best checkpoint (every algorithm);
   'report': s * 1000 + O + REPORT_SEED_SHIFT + j, the final numbers (`bin/evaluate.py`'s
             default), which no checkpoint was chosen on.
-Both lie between the training seeds (s * 1000 + i) and the health seeds (`lfa_jax.health`).
+Both lie between the training seeds (s * 1000 + i) and the health seeds (`lfa_jax.analysis.health`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfa_jax import networks as nets
+from lfa_jax.nets import networks as nets
 
 SEED_SETS = ("select", "report")
 # Report seeds start this far above the selection seeds, so the sets are disjoint for up to this many episodes.

@@ -19,12 +19,12 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization
 
-from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax import envs as envs_lib
-from lfa_jax import evaluation
-from lfa_jax import learner as learner_lib
-from lfa_jax import networks as nets
-from lfa_jax.checkpoint import CheckpointError
+from lfa_jax.run import evaluation
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.nets import networks as nets
+from lfa_jax.run.checkpoint import CheckpointError
 
 PARAMS_DIR = "params"
 # How an evaluation acts: on the policy's mode, or by sampling it.
@@ -80,7 +80,7 @@ def load_agent(path: str | os.PathLike, step: Optional[int] = None, seed_index: 
     raise FileNotFoundError(f"{path} does not exist; pass a training workdir or an exported params folder")
   if (path / PARAMS_DIR).exists() and step is None:
     config = ckpt_lib.load_config(path)
-    ckpt_lib.check_algo(config, "lfa", path)  # a baseline's workdir: lfa_jax.evaluate
+    ckpt_lib.check_algo(config, "lfa", path)  # a baseline's workdir: lfa_jax.run.evaluate
     target = _target_params(config)
     try:
       restored = ocp.StandardCheckpointer().restore(

@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-from lfa_jax import metrics as metrics_lib
+from lfa_jax.run import metrics as metrics_lib
 
 KINDS = ("curves", "grid", "latents", "rep")
 
@@ -70,7 +70,7 @@ REP_KEYS = ("rep/kl_total", "rep/active_units", "rep/gap_closed_mu", "rep/gap_cl
 
 
 def rep(workdirs, out, title=None):
-  """The representation-health figures (rep/*, lfa_jax/health.py) over training, one panel each."""
+  """The representation-health figures (rep/*, lfa_jax/analysis/health.py) over training, one panel each."""
   plt = _pyplot()
   fig, axes = plt.subplots(2, 3, figsize=(11, 5.6))
   found = False
@@ -100,7 +100,10 @@ def rep(workdirs, out, title=None):
 def _rollout_frames(workdir, steps, seed):
   """Observations, latents, reconstructions, predictions and rewards of one deterministic episode."""
   import jax
-  from lfa_jax import envs as envs_lib, export, learner as learner_lib, networks as nets
+  from lfa_jax import envs as envs_lib
+  from lfa_jax.run import export
+  from lfa_jax.agents import learner as learner_lib
+  from lfa_jax.nets import networks as nets
   agent = export.load_agent(workdir)
   params, spec = agent.params, agent.params.spec
   env = envs_lib.make_env_fn(agent.config)(seed)

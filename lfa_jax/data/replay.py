@@ -22,7 +22,7 @@ Sequences (variant rnn_pred, truncated BPTT). `sample_sequences` and
 stream, in chronological order (a window never wraps past the write position
 into older data), with mask[j] = 1 where steps j and j+1 form a pair of the
 same episode. A window may cross episode ends; the mask marks where, and the
-LSTM loss resets its carry there (`lfa_jax.losses.sequence_prediction_loss`).
+LSTM loss resets its carry there (`lfa_jax.rl.losses.sequence_prediction_loss`).
 
 Memory: 96x96x1 uint8 observations at the default capacity of 100,000 take
 96 * 96 * 100_000 bytes = 0.92 GB (CarRacing's 96x96x3: 2.76 GB), plus 4 bytes

@@ -1,14 +1,14 @@
 """Evaluating a saved agent end to end, as bin/evaluate.py does: which agent, which seeds, what is printed and written.
 
 `evaluate_workdir` needs only a workdir: its config.json and checkpoints/ (or params/, the
-exported params without optimiser state; see `lfa_jax.export`), and for a workdir of
+exported params without optimiser state; see `lfa_jax.run.export`), and for a workdir of
 several seeds the position of one seed (`seed_index`). Seeds default to the run's
 'report' set (`seed_set`), which never overlaps the training seeds nor the 'select' seeds on
 which the in-training evaluations chose the best checkpoint; the printed line and the JSON
 (seed_set, seeds) say which set was used. Frame-stack baselines (config algo ppo_stack,
-sac_stack) evaluate through `lfa_jax.baselines.evaluate`: greedy policy, no video.
+sac_stack) evaluate through `evaluate_baseline`: greedy policy, no video.
 
-The episode loop itself is `lfa_jax.evaluation`.
+The episode loop itself is `lfa_jax.run.evaluation`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,10 @@ import json
 from pathlib import Path
 from typing import Optional, Sequence
 
-from lfa_jax import checkpoint as ckpt_lib
-from lfa_jax import export
+import numpy as np
+
+from lfa_jax.run import checkpoint as ckpt_lib
+from lfa_jax.run import export
 
 SEED_SETS = ("report", "select")
 POLICIES = export.POLICIES
@@ -73,12 +75,11 @@ def load_agent(workdir, step: Optional[int] = None, seed_index: Optional[int] = 
 def _evaluate_baseline(workdir: str, algo: str, step, episodes, seeds, seed_set, policy, video, max_steps,
                        seed_index) -> dict:
   """Frame-stack baselines: no reconstruction video, same seeds and summary."""
-  from lfa_jax import baselines
   if video:
     raise ValueError(f"--video shows VAE reconstructions; algo {algo!r} has no VAE")
   if policy != "greedy":
     raise ValueError("--policy sample is for LFA agents; the baselines evaluate their greedy policy")
-  summary = baselines.evaluate(workdir, seeds, episodes, step, max_steps, seed_set,
+  summary = evaluate_baseline(workdir, seeds, episodes, step, max_steps, seed_set,
                                seed_index=_seed_index(workdir, seed_index))
   print(f"{summary['env']} ({algo}): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
         f"{summary['episodes']} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; source {summary['source']}; "
@@ -118,3 +119,34 @@ def evaluate_workdir(workdir: str, step: Optional[int] = None, episodes: int = 1
     with open(out, "w") as f:
       json.dump(summary, f, indent=2)
   return summary
+
+
+def evaluate_baseline(workdir, seeds: Optional[Sequence[int]] = None, episodes: int = 10, step: Optional[int] = None,
+             max_steps: int = 100_000, seed_set: str = "report", seed_index: int = 0) -> dict:
+  """Deterministic returns of a baseline workdir's checkpoint (best by eval return, else the latest).
+
+  `seed_index`: the position of the seed in the workdir's seeds. Without `seeds`, `episodes`
+  seeds of `seed_set` ('report' or 'select', see `lfa_jax.run.evaluation`); the summary's seed_set
+  is 'explicit' when `seeds` are given.
+  """
+  from lfa_jax import agents
+  from lfa_jax import envs as envs_lib
+  from lfa_jax.run import evaluation
+  from lfa_jax.nets import networks as nets
+  from lfa_jax.data import framestack
+  from lfa_jax.run import layout
+  config, params, source = layout.load_params(workdir, seed_index, step)
+  algo = config.algo
+  mod = agents.module(algo)
+  if seeds is None:
+    seeds = evaluation.env_seeds(config, seed_set, episodes)
+  else:
+    seed_set = "explicit"
+  spec = nets.ActionSpec.from_space(envs_lib.action_space_of(config))
+  low = None if spec.discrete else np.asarray(spec.low)
+  high = None if spec.discrete else np.asarray(spec.high)
+  returns = framestack.evaluate_stacked(mod.act_deterministic, params, envs_lib.make_env_fn(config), seeds,
+                                        int(config.env.frame_stack), low, high, max_steps=max_steps)
+  return {"env": config.env_name, "algo": algo, "source": source, "seed_set": seed_set, "seeds": [int(s) for s in seeds],
+          "returns": [float(r) for r in returns], "mean": float(np.mean(returns)), "std": float(np.std(returns)),
+          "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}

@@ -24,7 +24,7 @@ from typing import Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from lfa_jax import evaluation
+from lfa_jax.run import evaluation
 
 
 def check_stack_size(k: int) -> int:
@@ -196,7 +196,7 @@ class StackReplay:
 
 
 class StackPolicy:
-  """A frame-stack policy for `lfa_jax.evaluation.run_episodes`: `act_fn(params, stacks u8[K, H, W, k*C])`
+  """A frame-stack policy for `lfa_jax.run.evaluation.run_episodes`: `act_fn(params, stacks u8[K, H, W, k*C])`
   -> actions, on the last k frames of each episode. Continuous actions are clipped to
   [action_low, action_high] (None: not clipped)."""
 

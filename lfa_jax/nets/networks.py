@@ -34,7 +34,7 @@ from flax import struct
 
 from lfa_jax import config as config_lib
 from lfa_jax import hardware
-from lfa_jax.layers import ConvDown, ConvUp
+from lfa_jax.nets.layers import ConvDown, ConvUp
 
 _LOG_2PI = float(np.log(2 * np.pi))
 # LSTM layers of the rnn_pred predictor (SPEC: a 2-layer LSTM).

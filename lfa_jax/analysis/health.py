@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfa_jax import losses
-from lfa_jax import networks as nets
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
 
 # Added to seed * 1000 for the held-out environments; training uses seed * 1000 + i (i < num_envs)
 # and evaluation offsets of about 1e6, so these episodes are never trained or evaluated on.
@@ -348,7 +348,7 @@ def pretrain_on_frames(config, frames: HeldOut, updates: int, seed: int = 0):
   `train.rep_batch` within-episode pairs drawn without replacement by a Generator seeded
   with `seed`. The state is donated to the next step: use it before asking for the next.
   """
-  from lfa_jax import learner as learner_lib
+  from lfa_jax.agents import learner as learner_lib
   from lfa_jax.agents import lfa
   state = lfa.build_state(config)
   step = learner_lib.Learner(config).pretrain_step
@@ -363,8 +363,8 @@ def pretrain_on_frames(config, frames: HeldOut, updates: int, seed: int = 0):
 
 def report(path, step: Optional[int] = None, frames: int = 1024) -> tuple[dict, nets.Params, HeldOut]:
   """Health figures of a training workdir or an exported folder (best checkpoint, else latest, else `step`)."""
-  from lfa_jax import checkpoint as ckpt_lib
-  from lfa_jax import export
+  from lfa_jax.run import checkpoint as ckpt_lib
+  from lfa_jax.run import export
   config = ckpt_lib.load_config(path)
   if config.get("algo", "lfa") != "lfa":
     raise HealthError(f"{path} holds a {config.algo!r} agent, which has no decoder: representation health is "

@@ -5,7 +5,7 @@ A workdir holds:
     config.json          the resolved experiment config (written once, checked on resume)
     checkpoints/<step>/  orbax checkpoints: the train state, host-side counters (JSON)
                          and, optionally, the replay buffer
-    metrics.jsonl        one JSON object a line (see `lfa_jax.metrics`)
+    metrics.jsonl        one JSON object a line (see `lfa_jax.run.metrics`)
 
 orbax writes each checkpoint into a temporary folder and renames it when complete,
 so an interrupted or failed write (kill -9, disk full) never becomes the latest

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from lfa_jax import losses
-from lfa_jax import networks as nets
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
 from lfa_jax import rl
 
 REP_GROUP = ("encoder", "decoder", "predictor")

@@ -8,7 +8,7 @@ observation_space Box(0, 255, [S, S, C], uint8). The learner scales to [0, 1].
   carracing   gymnasium CarRacing-v3, continuous   [96,96,3]    Box(3): steer, gas, brake
   takecover   vizdoom take_cover.cfg               [96,96,1]    Discrete(2): MOVE_LEFT, MOVE_RIGHT
   defendline  vizdoom defend_the_line.cfg          [96,96,1]    Discrete(3): TURN_LEFT, TURN_RIGHT, ATTACK
-  toy         lfa_jax.toy.MovingSquareEnv          [96,96,1]    Discrete(2): left, right
+  toy         lfa_jax.envs.toy.MovingSquareEnv          [96,96,1]    Discrete(2): left, right
   any other registered gymnasium id with an image observation, resized to [96,96,C].
 
 ViZDoom renders 160x120 RGB24, converted to luma Y = 0.299 R + 0.587 G + 0.114 B
@@ -41,7 +41,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from lfa_jax import toy
+from lfa_jax.envs import toy
 
 ENV_NAMES = ("carracing", "takecover", "defendline", "toy")
 IMAGE_SIZE = 96

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from lfa_jax import losses
+from lfa_jax.rl import losses
 
 
 def freeze_config(config: Mapping[str, Any]) -> dict:

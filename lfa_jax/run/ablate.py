@@ -12,7 +12,7 @@ loop (`lfa_jax.run.loop`). Folder layout under the root:
     <variant>/           one variant: a training workdir (`lfa_jax.run.layout`) of all its seeds
 
 Running again resumes: finished variants are skipped, an interrupted one continues from its
-latest checkpoint. `lfa_jax.report` reads the folder.
+latest checkpoint. `lfa_jax.analysis.report` reads the folder.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax import config as config_lib
 from lfa_jax.run import layout
 from lfa_jax.run import loop

@@ -36,7 +36,7 @@ rollout lags the learner's newest params by at most one update; the version
 used is recorded in `timing.params_version`.
 
 Faults. When a worker process dies or hangs, its envs are restarted with fresh
-seeds (see `lfa_jax.vector`). The step t whose transition was lost is kept in
+seeds (see `lfa_jax.envs.vector`). The step t whose transition was lost is kept in
 the rollout with crashed[t] = True and labelled as an episode cut by
 truncation at the last good observation obs[t]: reward 0, terminated False,
 truncated True and final_values[t] = values[t] (the value of that last good
@@ -66,9 +66,9 @@ from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
 import jax
 import numpy as np
 
-from lfa_jax import networks as nets
-from lfa_jax.networks import ActOutput
-from lfa_jax.vector import EnvFn, VectorEnv
+from lfa_jax.nets import networks as nets
+from lfa_jax.nets.networks import ActOutput
+from lfa_jax.envs.vector import EnvFn, VectorEnv
 
 log = logging.getLogger(__name__)
 
@@ -282,7 +282,7 @@ class Actor:
     queue_size: finished rollouts the pipelined thread may hold ahead.
     latent_dim: D, the width of prev_mu.
     carry_dim: width of the recurrent carry act_fn takes and returns (rnn_pred:
-      `lfa_jax.networks.carry_dim(config)`); 0 for a feedforward act_fn.
+      `lfa_jax.nets.networks.carry_dim(config)`); 0 for a feedforward act_fn.
     env_groups: groups of envs stepped while acting on another; None picks 2
       when N is even and stepping can overlap acting (worker processes or
       env_thread), else 1. Must divide N.

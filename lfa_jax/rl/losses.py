@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lfa_jax import networks as nets
+from lfa_jax.nets import networks as nets
 
 _LOG_2PI = float(np.log(2 * np.pi))
 

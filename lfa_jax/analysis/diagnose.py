@@ -11,7 +11,7 @@ base config) with `pretrain_step` for a number of updates on the same random-pol
 measures every setting on the same held-out frames every few updates: one row per
 measurement, printed and written as JSON.
 
-`lfa_jax.health` defines every figure.
+`lfa_jax.analysis.health` defines every figure.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from typing import Optional, Sequence
 import jax
 import numpy as np
 
-from lfa_jax import health
-from lfa_jax import plan
+from lfa_jax.analysis import health
+from lfa_jax.run import plan
 from lfa_jax import envs as envs_lib
 from lfa_jax.run import seeds as seeds_lib
 

@@ -1,7 +1,7 @@
 """What bin/plan.py and the bin/bench_*.py scripts share: the run-length plan of a config, printed.
 
 `print_plan` is bin/plan.py (and bin/bench_learner.py --plan): the command line and this
-machine first, then `lfa_jax.plan`'s measurements of the config's learner steps, acting calls
+machine first, then `lfa_jax.run.plan`'s measurements of the config's learner steps, acting calls
 and envs, and the expected wall-clock of its Stage 1 and Stage 2.
 """
 
@@ -11,7 +11,7 @@ import sys
 from typing import Optional, Sequence
 
 from lfa_jax import hardware
-from lfa_jax import plan
+from lfa_jax.run import plan
 
 
 def print_plan(config, name: str, overrides: Sequence[str] = (), repeats: int = 2, envs: bool = True,

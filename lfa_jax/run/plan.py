@@ -29,10 +29,12 @@ from typing import Optional
 import jax
 import numpy as np
 
+from lfa_jax import envs as envs_lib
 from lfa_jax import hardware
-from lfa_jax import learner as learner_lib
-from lfa_jax import losses
-from lfa_jax import networks as nets
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
+from lfa_jax.run import seeds as seeds_lib
 
 
 @dataclasses.dataclass
@@ -69,8 +71,6 @@ def _actions(rng, spec: nets.ActionSpec, shape) -> np.ndarray:
 
 
 def _obs_and_action(config) -> tuple:
-  from lfa_jax import envs as envs_lib
-from lfa_jax.run import seeds as seeds_lib
   info = envs_lib.env_info(config.env_name, **envs_lib.env_options(config))
   if info.discrete:
     return info.obs_shape, nets.ActionSpec("discrete", info.action_dim)
@@ -144,7 +144,7 @@ def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
 
 
 def _measure_envs(config, learner, params, timings: Timings, repeats: int) -> None:
-  from lfa_jax import actor as actor_lib
+  from lfa_jax.agents import actor as actor_lib
   t = config.train
   env_fn = envs_lib.make_env_fn(config)
   env_fns = [functools.partial(env_fn, seeds_lib.train_env_seed(config, i)) for i in range(t.num_envs)]

@@ -1,0 +1,1 @@
+"""Looking at runs: representation health, statistics, reports and figures."""
