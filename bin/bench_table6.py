@@ -96,7 +96,7 @@ def _sizes(args: dict) -> dict:
 
 
 def _config(env: str, algo: str, sizes: dict, cpu: bool):
-  from lfa_jax.config import load_config_file
+  from lfa_jax.presets import load_config_file
   name = env if algo == "lfa" else f"{env}_{algo}"
   c = load_config_file(f"{name}_cpu" if cpu else name)
   t, net = c.train, c.net

@@ -26,7 +26,7 @@ from typing import Optional
 from absl import app, flags
 from ml_collections import config_flags
 
-from lfa_jax import config as config_lib
+from lfa_jax import presets
 from lfa_jax.run.checkpoint import CheckpointError
 
 # Flags defined by the functions below are attributed to their caller (the script), not to this module.
@@ -48,11 +48,11 @@ def define_config_flag(required: bool = True, help_string: Optional[str] = None,
   """The `--config` flag: an experiment config, with `--config.key=value` overrides; `.value` is the ConfigDict.
 
   Every script that takes an experiment config defines it through this function, so what
-  `--config` accepts is decided here: what `lfa_jax.config.config_flag` takes (preset specs,
-  config files with an optional `:arg`, old config names; see `lfa_jax.config.load_config_file`).
+  `--config` accepts is decided here: what `lfa_jax.presets.config_flag` takes (preset specs,
+  config files with an optional `:arg`, old config names; see `lfa_jax.presets.load_config_file`).
   Required by default; otherwise it defaults to DEFAULT_CONFIG. `config_file()` is the text given.
   """
-  holder = config_lib.config_flag("config", None if required else DEFAULT_CONFIG, lock_config=lock_config,
+  holder = presets.config_flag("config", None if required else DEFAULT_CONFIG, lock_config=lock_config,
                                   **({"help_string": help_string} if help_string else {}))
   flags.declare_key_flag("config")  # listed in the calling script's --help
   if required:

@@ -1,14 +1,10 @@
-"""The default experiment config, and loading a config by name, path or preset.
+"""The default experiment config: every field, its comment and its checks.
 
 Every field has a one-line comment. Experiments (`lfa_jax.presets`, and config files
 such as `configs/experiment.py`) start from `default_config()` and override fields;
 they never add new ones. `validate(config)` rejects keys that the default does not
-know, so a typo is an error and not a silent no-op.
-
-`load_config_file` turns what a user passes as `--config` into a config: a config file
-path (optionally `path.py:arg`), a preset spec ('takecover,cpu,ppo_stack') or an old
-config file name. `config_flag` defines an absl flag that accepts all of these and
-`--config.<field>=<value>` overrides.
+know, so a typo is an error and not a silent no-op. Loading a `--config` by name,
+path or preset is `lfa_jax.presets.load_config_file`.
 """
 
 from __future__ import annotations
@@ -16,12 +12,8 @@ from __future__ import annotations
 from typing import Any, Mapping, Optional
 
 import ml_collections
-from absl import flags as absl_flags
 
 from lfa_jax.nets import layers
-
-# A flag that `config_flag` defines belongs to the script that calls it (its --help lists it), not to this module.
-absl_flags.disclaim_key_flags()
 
 VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
 SEED_EXECS = ("auto", "vmap", "map", "loop")
@@ -360,108 +352,6 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
   if net.get("input_norm", "none") not in INPUT_NORMS:
     raise ValueError(f"net.input_norm must be one of {INPUT_NORMS}, got {net['input_norm']!r}")
   return config
-
-
-class ConfigNotFoundError(FileNotFoundError, ValueError):
-  """`load_config_file` was given no existing file and no preset: a missing path, or an unknown name."""
-
-
-def _load_file(path, args) -> ml_collections.ConfigDict:
-  import importlib.util
-
-  spec = importlib.util.spec_from_file_location(f"_lfa_config_{path.stem}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  if not hasattr(module, "get_config"):
-    raise AttributeError(f"config file {path} has no get_config() function")
-  return validate(module.get_config(*args))
-
-
-def load_config_file(name_or_path) -> ml_collections.ConfigDict:
-  """The validated config that `name_or_path` names; every form a `--config` flag has taken:
-
-  * a path to a .py file with `get_config()`; `path.py:arg` calls `get_config(arg)`, as
-    ml_collections' config_flags does: 'configs/experiment.py:takecover,cpu,ppo_stack';
-  * a preset spec (`lfa_jax.presets`): 'takecover', 'takecover,cpu', 'smoke,sac_stack';
-  * an old config file name, as a name or as a path in a folder named `configs` that no
-    longer exists: 'takecover_cpu' and 'configs/takecover_cpu.py' are 'takecover,cpu',
-    'configs/takecover_ppo_stack_cpu.py' is 'takecover,ppo_stack,cpu' (`presets.legacy_spec`:
-    the name's blocks joined by '_'). 'configs/experiment.py:<spec>' is `<spec>` when that
-    file is not there (run from outside the checkout, or an installed package).
-
-  An existing file always wins over a preset. A missing file or an unknown name raises
-  ConfigNotFoundError (both a FileNotFoundError and a ValueError) listing the preset
-  blocks; a spec whose blocks do not combine raises `presets.PresetError` (a ValueError).
-  """
-  import pathlib
-
-  from lfa_jax import presets
-
-  text = str(name_or_path)
-  head, colon, arg = text.partition(":")
-  known = "known configs: a path to a .py config file, or a preset spec of comma-separated blocks: "
-  if head.endswith(".py"):
-    path = pathlib.Path(head)
-    if path.exists():
-      return _load_file(path, (arg,) if colon else ())
-    legacy = presets.legacy_spec(path.stem) if path.parent.name == "configs" else None
-    if legacy is not None and path.stem == "experiment":
-      return presets.get_config(arg if colon else legacy)
-    if legacy is None or colon:
-      raise ConfigNotFoundError(f"config file {path} does not exist; {known}{presets.known_blocks()}")
-    return presets.get_config(legacy)
-  if colon:
-    raise ConfigNotFoundError(f"{text!r}: only a .py config file takes a ':' argument "
-                              f"(configs/experiment.py:takecover,cpu); a preset spec is written alone")
-  try:
-    return presets.get_config(presets.legacy_spec(text) or text)
-  except presets.UnknownBlockError as e:
-    if "," in text:  # meant as a spec: presets' message says which blocks are unknown
-      raise ConfigNotFoundError(str(e)) from e
-    raise ConfigNotFoundError(f"no config file or preset named {text!r}; {known}{presets.known_blocks()}") from e
-
-
-def config_flag(name: str = "config", default: Optional[str] = None,
-                help_string: str = "Experiment config: a preset spec (takecover,cpu,ppo_stack), "
-                                   "a config file (configs/experiment.py:takecover,cpu) or an old config name.",
-                lock_config: bool = True, flag_values=None):
-  """`config_flags.DEFINE_config_file`, but its value goes through `load_config_file`.
-
-  Returns the absl FlagHolder; `.value` is the validated ConfigDict. Every form
-  `load_config_file` takes works (`--config takecover,cpu`, `--config configs/takecover_cpu.py`
-  after that file is gone, `--config configs/experiment.py:smoke,sac_stack`), and so do
-  config_flags' overrides, `--config.train.total_steps=50000`, applied after loading.
-  """
-  from ml_collections import config_flags
-
-  flag_values = absl_flags.FLAGS if flag_values is None else flag_values
-  holder = config_flags.DEFINE_config_file(name, None, help_string, flag_values=flag_values,
-                                           lock_config=lock_config)
-  flag_values[name].parser = _ConfigArgParser(name, lock_config)
-  if default is not None:
-    flag_values.set_default(name, default)
-  return holder
-
-
-class _ConfigArgParser(absl_flags.ArgumentParser):
-  """The parser `config_flag` gives its flag: `load_config_file`, its errors as flag errors."""
-
-  def __init__(self, name: str, lock_config: bool):
-    self.name = name
-    self._lock_config = lock_config
-
-  def parse(self, argument):
-    try:
-      config = load_config_file(argument)
-    except (FileNotFoundError, ValueError, KeyError, TypeError, AttributeError) as e:
-      # absl reports a ValueError as `flag --config=...: <message>`.
-      raise ValueError(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)) from e
-    if self._lock_config:
-      config.lock()
-    return config
-
-  def flag_type(self):
-    return "config object"
 
 
 def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

@@ -118,7 +118,8 @@ SEEDS = (0, 1)
 
 
 def make_config(name: str, overrides: dict, **extra):
-  from lfa_jax.config import load_config_file, validate
+  from lfa_jax.config import validate
+  from lfa_jax.presets import load_config_file
   config = load_config_file(name)
   with config.unlocked():
     for path, value in {**overrides, **PINNED, **extra}.items():

@@ -23,9 +23,11 @@ from typing import Optional, Sequence
 import jax
 import numpy as np
 
-from lfa_jax.analysis import health
-from lfa_jax.run import plan
 from lfa_jax import envs as envs_lib
+from lfa_jax.analysis import health
+from lfa_jax.nets import networks as nets
+from lfa_jax.rl import losses
+from lfa_jax.run import plan
 from lfa_jax.run import seeds as seeds_lib
 
 SUMMARY = ("kl_total", "active_units", "gap_closed_mu", "gap_closed_sample", "pixel_r2_mu", "pixel_r2_sample",
@@ -40,7 +42,7 @@ def workdir_health(workdir, step: Optional[int] = None, frames: int = 1024, out:
   held-out frames, printed; written as JSON to `out` and as a PNG grid to `grid` when given."""
   if frames < 2:
     raise ValueError(f"--frames must be >= 2, got {frames}")
-  figures, params, held = health.report(workdir, step, frames)
+  figures, params, held = saved_health(workdir, step, frames)
   if grid:
     health.write_grid(params, held, grid)
   print(f"{figures['source']}: {figures['frames']} held-out frames of {figures['env']}")
@@ -94,7 +96,7 @@ def stage1_levers(base, settings: Sequence[str], updates: int = 300, every: int 
   for spec in settings:
     name, config = setting(base, spec)
     t0 = time.perf_counter()
-    for u, state, m, batch in health.pretrain_on_frames(config, train, updates):
+    for u, state, m, batch in pretrain_on_frames(config, train, updates):
       if u % every == 0 or u == updates:
         jax.block_until_ready(m)
         train_s = time.perf_counter() - t0
@@ -113,3 +115,38 @@ def stage1_levers(base, settings: Sequence[str], updates: int = 300, every: int 
     with open(out, "w") as f:
       json.dump({"command": command, "rows": rows}, f, indent=1)
   return rows
+
+
+def pretrain_on_frames(config, frames: health.HeldOut, updates: int, seed: int = 0):
+  """Stage 1 from scratch on `frames`: yields (update, state, metrics, batch) after each pre-training update.
+
+  A fresh train state for `config` takes `updates` `pretrain_step`s, each on
+  `train.rep_batch` within-episode pairs drawn without replacement by a Generator seeded
+  with `seed`. The state is donated to the next step: use it before asking for the next.
+  """
+  from lfa_jax.agents import learner as learner_lib
+  from lfa_jax.agents import lfa
+  state = lfa.build_state(config)
+  step = learner_lib.Learner(config).pretrain_step
+  pairs = np.nonzero(frames.successor)[0]
+  rng = np.random.default_rng(seed)
+  for u in range(1, int(updates) + 1):
+    idx = rng.choice(pairs, int(config.train.rep_batch), replace=False)
+    batch = losses.RepBatch(frames.obs[idx], frames.actions[idx], frames.obs[idx + 1], np.ones(len(idx), np.float32))
+    state, metrics = step(state, batch)
+    yield u, state, metrics, batch
+
+
+def saved_health(path, step: Optional[int] = None, frames: int = 1024) -> tuple[dict, nets.Params, health.HeldOut]:
+  """Health figures of a training workdir or an exported folder (best checkpoint, else latest, else `step`)."""
+  from lfa_jax.run import checkpoint as ckpt_lib
+  from lfa_jax.run import export
+  config = ckpt_lib.load_config(path)
+  if config.get("algo", "lfa") != "lfa":
+    raise health.HealthError(f"{path} holds a {config.algo!r} agent, which has no decoder: representation "
+                             f"health is defined for the LFA agent only")
+  agent = export.load_agent(path, step)
+  held = health.held_out_for(agent.config, frames)
+  figures = health.measure(agent.params, held, agent.config.loss.recon, float(agent.config.loss.recon_sigma))
+  figures.update(source=agent.source, env=agent.config.env_name)
+  return figures, agent.params, held

@@ -341,41 +341,6 @@ def held_out_for(config, frames: int) -> HeldOut:
                         frames)
 
 
-def pretrain_on_frames(config, frames: HeldOut, updates: int, seed: int = 0):
-  """Stage 1 from scratch on `frames`: yields (update, state, metrics, batch) after each pre-training update.
-
-  A fresh train state for `config` takes `updates` `pretrain_step`s, each on
-  `train.rep_batch` within-episode pairs drawn without replacement by a Generator seeded
-  with `seed`. The state is donated to the next step: use it before asking for the next.
-  """
-  from lfa_jax.agents import learner as learner_lib
-  from lfa_jax.agents import lfa
-  state = lfa.build_state(config)
-  step = learner_lib.Learner(config).pretrain_step
-  pairs = np.nonzero(frames.successor)[0]
-  rng = np.random.default_rng(seed)
-  for u in range(1, int(updates) + 1):
-    idx = rng.choice(pairs, int(config.train.rep_batch), replace=False)
-    batch = losses.RepBatch(frames.obs[idx], frames.actions[idx], frames.obs[idx + 1], np.ones(len(idx), np.float32))
-    state, metrics = step(state, batch)
-    yield u, state, metrics, batch
-
-
-def report(path, step: Optional[int] = None, frames: int = 1024) -> tuple[dict, nets.Params, HeldOut]:
-  """Health figures of a training workdir or an exported folder (best checkpoint, else latest, else `step`)."""
-  from lfa_jax.run import checkpoint as ckpt_lib
-  from lfa_jax.run import export
-  config = ckpt_lib.load_config(path)
-  if config.get("algo", "lfa") != "lfa":
-    raise HealthError(f"{path} holds a {config.algo!r} agent, which has no decoder: representation health is "
-                      f"defined for the LFA agent only")
-  agent = export.load_agent(path, step)
-  held = held_out_for(agent.config, frames)
-  figures = measure(agent.params, held, agent.config.loss.recon, float(agent.config.loss.recon_sigma))
-  figures.update(source=agent.source, env=agent.config.env_name)
-  return figures, agent.params, held
-
-
 def write_grid(params: nets.Params, held: HeldOut, out, columns: int = 8) -> None:
   """A PNG of `columns` held-out frames: frame t, its reconstruction at mu, frame t+1, the decoded P(mu_t, a_t)."""
   import matplotlib
