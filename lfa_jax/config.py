@@ -26,7 +26,7 @@ BASELINES = ALGOS[1:]
 
 
 def default_config() -> ml_collections.ConfigDict:
-  """Paper-faithful defaults (SPEC.md), for Take Cover."""
+  """Paper-faithful defaults, for Take Cover."""
   c = ml_collections.ConfigDict()
   # Environment name for `lfa_jax.envs.make_env`: carracing, takecover, defendline, toy or a gymnasium id.
   c.env_name = "takecover"
@@ -333,7 +333,7 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
   if not isinstance(frame_stack, int) or frame_stack < 1:
     raise ValueError(f"env.frame_stack must be an integer >= 1 (frames stacked as channels), got {frame_stack!r}")
   if algo == "lfa" and frame_stack != 1:
-    raise ValueError(f"algo 'lfa' takes no frame stack (SPEC); env.frame_stack must be 1, got {frame_stack}")
+    raise ValueError(f"algo 'lfa' takes no frame stack; env.frame_stack must be 1, got {frame_stack}")
   sac = config.get("sac", {})
   if not 0.0 < sac.get("tau", 0.005) <= 1.0:
     raise ValueError(f"sac.tau must be in (0, 1], got {sac['tau']!r}")
@@ -355,7 +355,7 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
 
 
 def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """Changes only what cannot fit a 2-core CPU machine in a session; every other SPEC value stays.
+  """Changes only what cannot fit a 2-core CPU machine in a session; every other paper value stays.
 
   Measured here (bin/bench_learner.py): one representation update at batch 256 costs
   about a second, so the paper's cadence (one every 100 steps) and its Stage 1
@@ -396,7 +396,7 @@ def baseline_config(c: ml_collections.ConfigDict, algo: str, frame_stack: int = 
   """The frame-stack baseline `algo` on the experiment of LFA config `c` (a copy; `c` is unchanged).
 
   Same env, seeds, step budget, evaluation, optimiser and PPO/SAC fields; the baseline sets
-  `algo`, stacks `frame_stack` frames as input channels (SPEC: 4) and has no Stage 1: every
+  `algo`, stacks `frame_stack` frames as input channels (4 by default) and has no Stage 1: every
   step of train.total_steps is an RL step (pretraining zeroed, so config.json says so).
   The LFA-only fields it carries (VAE, predictor, rep_every, ...) are unused.
   """

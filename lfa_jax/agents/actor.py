@@ -1,7 +1,7 @@
 """The host actor: N environments in worker processes feeding a jitted policy.
 
 The actor owns environments and numpy; the learner owns device arrays; they
-meet at fixed-shape `Rollout`s (STYLE.md). The learner hands over its jitted
+meet at fixed-shape `Rollout`s. The learner hands over its jitted
 acting function
 
   act_fn(params, obs_u8[n, H, W, C], prev_mu f32[n, D], prev_action, is_first bool[n],

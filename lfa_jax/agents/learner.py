@@ -1,7 +1,7 @@
 """Training state and the jitted update steps of the Latent Field Agent.
 
 Two optimiser groups, each Adam(3e-4, 0.9, 0.999) with decoupled weight decay
-1e-5 and global-norm clipping at 1.0 (SPEC): the representation group
+1e-5 and global-norm clipping at 1.0: the representation group
 (encoder, decoder, predictor) and the policy group (actor, critic, Q head).
 
 * `pretrain_step(state, batch)`: Stage 1, L_VAE + L_pred on replay pairs.

@@ -6,7 +6,7 @@ decoder, predictor and Q head are None, so `networks.policy / value / sample /
 log_prob` and `losses.ppo_loss` apply unchanged. The encoder is trained by the
 whole PPO loss (surrogate + value + entropy) on every minibatch.
 
-Hyperparameters are SPEC's PPO ones (config.loss / config.optim / config.train):
+Hyperparameters are LFA's PPO ones (config.loss / config.optim / config.train):
 clip 0.2, value 0.5, entropy 0.01, GAE 0.99 / 0.95, 10 epochs, minibatch 64, one
 AdamW(3e-4, 0.9, 0.999, wd 1e-5) with global-norm clipping 1.0 over all params,
 rewards scaled by loss.reward_scale inside the learner. Continuous actions get

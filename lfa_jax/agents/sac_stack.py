@@ -27,7 +27,7 @@ Continuous SAC uses one reparameterised sample instead of the sums.
 
 `update(state, batch)` is one jit: the critic step (encoder + twin critics), the
 actor step on the updated critics, the temperature step, then the Polyak update
-of the targets. The optimiser is SPEC's (AdamW 3e-4, wd 1e-5, clip 1.0) for the
+of the targets. The optimiser is LFA's (AdamW 3e-4, wd 1e-5, clip 1.0) for the
 critic and the actor, plain Adam(optim.lr) for log_alpha. Time-limit truncations
 bootstrap (only `terminated` stops the target); rewards are scaled by
 loss.reward_scale inside the update. The non-finite guard (`rl.all_finite`,

@@ -1,4 +1,4 @@
-"""The statistics of the paper's tables (SPEC "Statistics"), as small pure functions over numpy arrays.
+"""The statistics of the paper's tables, as small pure functions over numpy arrays.
 
 * `describe(x)`: n, mean, sample std (ddof=1) and the 95% t confidence interval of the mean.
 * `paired_test(a, b)`: paired t-test by seed (scipy.stats.ttest_rel, two-sided), the 95% t

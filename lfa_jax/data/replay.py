@@ -1,7 +1,7 @@
 """A uint8 replay buffer of within-episode transition pairs (s_t, a_t, s_{t+1}).
 
 The representation update of Stage 2 and the pre-training epochs of Stage 1
-(SPEC "Training procedure") train the VAE and the latent predictor on pairs of
+(the training procedure) train the VAE and the latent predictor on pairs of
 consecutive observations. The buffer keeps one ring per environment stream, so
 the successor of a stored step is the next slot of the same ring, and a pair
 is valid only when that successor is not the first step of a new episode.

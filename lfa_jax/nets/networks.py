@@ -37,7 +37,7 @@ from lfa_jax import hardware
 from lfa_jax.nets.layers import ConvDown, ConvUp
 
 _LOG_2PI = float(np.log(2 * np.pi))
-# LSTM layers of the rnn_pred predictor (SPEC: a 2-layer LSTM).
+# LSTM layers of the rnn_pred predictor (a 2-layer LSTM).
 LSTM_LAYERS = 2
 
 
