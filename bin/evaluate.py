@@ -25,7 +25,8 @@ _SEED_SET = flags.DEFINE_enum("seed_set", "report", list(evaluate.SEED_SETS),
                               "Seeds to evaluate on: 'report' (disjoint from the checkpoint-selection seeds) or "
                               "'select' (those the in-training evaluations, and so the best checkpoint, used).")
 _POLICY = flags.DEFINE_enum("policy", "greedy", list(evaluate.POLICIES),
-                            "Act on the policy's mode (argmax / mean), or sample it (no exploration noise).")
+                            "Act on the policy's mode (argmax / mean), sample it (no exploration noise), or act uniformly at "
+                            "random on the same env and seeds (the floor).")
 _OUT = flags.DEFINE_string("out", None, "Write the returns and summary as JSON here.")
 _VIDEO = flags.DEFINE_string("video", None, "Record episode 0 as an mp4: frame | reconstruction | predicted next frame.")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 100_000, "Step cap per episode.")

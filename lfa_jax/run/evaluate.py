@@ -23,7 +23,7 @@ from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax.run import export
 
 SEED_SETS = ("report", "select")
-POLICIES = export.POLICIES
+POLICIES = (*export.POLICIES, "random")
 
 
 def check_request(episodes: int, max_steps: int, seeds: Optional[Sequence[int]]) -> None:
@@ -94,7 +94,8 @@ def evaluate_workdir(workdir: str, step: Optional[int] = None, episodes: int = 1
   """Evaluates the agent saved in `workdir` (module docstring), prints one line and writes `out` as JSON.
 
   `step`: the checkpoint (default: the best by eval return, else the latest). `seeds`: explicit
-  episode seeds, overriding `episodes` and `seed_set`. `policy`: 'greedy' (the mode) or 'sample'.
+  episode seeds, overriding `episodes` and `seed_set`. `policy`: 'greedy' (the mode), 'sample', or
+  'random' (a uniformly random policy on the same env and seeds: the floor to read the agent against).
   `video`: an mp4 of episode 0 (frame | reconstruction | predicted next frame; LFA only).
   Returns the summary; a mistake in the arguments or an unusable workdir raises ValueError or
   CheckpointError.
@@ -104,7 +105,9 @@ def evaluate_workdir(workdir: str, step: Optional[int] = None, episodes: int = 1
     raise ValueError(f"--seed_set must be one of {SEED_SETS}, got {seed_set!r}")
   seeds = list(seeds) if seeds else None
   algo = saved_algo(workdir)
-  if algo != "lfa":
+  if policy == "random":
+    summary = evaluate_random(workdir, episodes, seeds, seed_set, max_steps, seed_index)
+  elif algo != "lfa":
     summary = _evaluate_baseline(workdir, algo, step, episodes, seeds, seed_set, policy, video, max_steps,
                                  seed_index)
   else:
@@ -150,3 +153,27 @@ def evaluate_baseline(workdir, seeds: Optional[Sequence[int]] = None, episodes: 
   return {"env": config.env_name, "algo": algo, "source": source, "seed_set": seed_set, "seeds": [int(s) for s in seeds],
           "returns": [float(r) for r in returns], "mean": float(np.mean(returns)), "std": float(np.std(returns)),
           "min": float(np.min(returns)), "max": float(np.max(returns)), "episodes": len(seeds)}
+
+
+def evaluate_random(workdir, episodes: int = 10, seeds: Optional[Sequence[int]] = None, seed_set: str = "report",
+                    max_steps: int = 100_000, seed_index: Optional[int] = None) -> dict:
+  """A uniformly random policy on the env and evaluation seeds of a workdir's run (no params are loaded)."""
+  from lfa_jax import envs as envs_lib
+  from lfa_jax.run import evaluation
+  from lfa_jax.nets import networks as nets
+  from lfa_jax.run import layout
+  from lfa_jax.run import seeds as seeds_lib
+  config = ckpt_lib.load_config(workdir)
+  if (Path(workdir) / layout.SEEDS_FILE).exists():
+    config = seeds_lib.seed_config(config, layout.seed_index(workdir, _seed_index(workdir, seed_index)))
+  used_set = "explicit" if seeds else seed_set
+  seeds = seeds or evaluation.env_seeds(config, seed_set, episodes)
+  policy = evaluation.RandomPolicy(nets.ActionSpec.from_space(envs_lib.action_space_of(config)), seed=seeds[0])
+  returns = evaluation.run_episodes(policy, envs_lib.make_env_fn(config), seeds, max_steps)
+  summary = {"env": config.env_name, "source": "uniform random policy", "policy": "random", "seed_set": used_set,
+             "seeds": [int(s) for s in seeds], "returns": [float(r) for r in returns], "mean": float(np.mean(returns)),
+             "std": float(np.std(returns)), "min": float(np.min(returns)), "max": float(np.max(returns)),
+             "episodes": len(seeds)}
+  print(f"{config.env_name} (random policy): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
+        f"{len(seeds)} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; {seed_text(summary)})")
+  return summary

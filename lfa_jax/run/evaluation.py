@@ -69,6 +69,33 @@ class LatentPolicy:
     return out.mu, actions, np.zeros(len(obs), bool), carry
 
 
+class RandomPolicy:
+  """A uniformly random policy for `run_episodes` (the floor every agent is read against).
+
+  Discrete actions uniform over the actions; continuous ones uniform in the action bounds.
+  Its Generator is seeded with `seed`, so the same seeds give the same episodes.
+  """
+
+  def __init__(self, action_spec: nets.ActionSpec, seed: int = 0):
+    self.spec = action_spec
+    self.rng = np.random.default_rng(int(seed))
+    self.bounds = None if action_spec.discrete else (action_spec.low, action_spec.high)
+
+  def start(self, obs: np.ndarray):
+    return None
+
+  def act(self, state, obs: np.ndarray, t: int):
+    n, spec = len(obs), self.spec
+    if spec.discrete:
+      actions = self.rng.integers(spec.size, size=n).astype(np.int32)
+    else:
+      actions = self.rng.uniform(np.asarray(spec.low), np.asarray(spec.high), (n, spec.size)).astype(np.float32)
+    return actions, actions
+
+  def advance(self, state, out, actions: np.ndarray, obs: np.ndarray):
+    return None
+
+
 def run_episodes(policy, env_fn: Callable[[int], object], seeds: Sequence[int], max_steps: int = 100_000,
                  on_frame: Callable | None = None) -> np.ndarray:
   """Runs one episode per seed with `policy`; returns the returns [K]. The one evaluator of every agent.
