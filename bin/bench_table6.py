@@ -267,16 +267,13 @@ def _child(cell: str, args: dict) -> None:
 
 
 def _read_return(workdir: str):
-  """(mean, step, std, n) of the last eval/return_mean: of one run, or over the seeds of a
-  bin/ablate.py variant folder (seeds.json; std with ddof=1, step the smallest)."""
+  """(mean, step, std, n) of the last eval/return_mean over the seeds of a workdir (std with ddof=1,
+  step the smallest)."""
   import numpy as np
-  from lfa_jax.run import metrics
-  seeds_file = Path(workdir) / "seeds.json"
-  runs = ([Path(workdir) / f"seed_{s}" for s in json.loads(seeds_file.read_text())["seeds"]]
-          if seeds_file.exists() else [Path(workdir)])
+  from lfa_jax.run import layout
   last = []
-  for run in runs:
-    evals = [r for r in metrics.read_metrics(run) if "eval/return_mean" in r]
+  for seed in layout.read_seeds(workdir):
+    evals = [r for r in layout.read_metrics(workdir, seed) if "eval/return_mean" in r]
     if evals:
       last.append((evals[-1]["eval/return_mean"], evals[-1]["step"]))
   if not last:

@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-from lfa_jax.run import metrics as metrics_lib
+from lfa_jax.run import layout
 
 KINDS = ("curves", "grid", "latents", "rep")
 
@@ -28,21 +28,39 @@ def _pyplot():
   return plt
 
 
+def seed_runs(workdirs) -> list[tuple[str, str | None]]:
+  """(workdir, seed) of every seed of every workdir (a seed of None: an older single-run workdir)."""
+  out = []
+  for wd in workdirs:
+    if layout.is_run(wd):
+      out.extend((str(wd), s) for s in layout.read_seeds(wd))
+    else:
+      out.append((str(wd), None))
+  return out
+
+
+def _label(wd, seed, several: bool) -> str:
+  return f"{wd} seed {seed}" if seed is not None and several else str(wd)
+
+
 def curves(workdirs, out, key="eval/return_mean", title=None):
-  """One line per workdir of metric `key` over env steps; with several, their mean and a 95% t band."""
+  """One line per run (every seed of every workdir) of metric `key` over env steps; with several, their
+  mean and a 95% t band."""
   from scipy import stats
   plt = _pyplot()
   series = []
   fig, ax = plt.subplots(figsize=(7, 4.2))
-  for wd in workdirs:
-    recs = [r for r in metrics_lib.read_metrics(wd) if key in r]
+  runs = seed_runs(workdirs)
+  for wd, seed in runs:
+    recs = [r for r in layout.read_metrics(wd, seed) if key in r]
     if not recs:
-      print(f"warning: no '{key}' in {wd}", file=sys.stderr)
+      print(f"warning: no '{key}' in {_label(wd, seed, True)}", file=sys.stderr)
       continue
     steps = np.array([r["step"] for r in recs])
     vals = np.array([float(r[key]) for r in recs])
     series.append((steps, vals))
-    ax.plot(steps, vals, lw=1, alpha=0.45 if len(workdirs) > 1 else 1.0, label=str(wd) if len(workdirs) <= 5 else None)
+    ax.plot(steps, vals, lw=1, alpha=0.45 if len(runs) > 1 else 1.0,
+            label=_label(wd, seed, len(runs) > 1) if len(runs) <= 5 else None)
   if not series:
     raise ValueError(f"no workdir has metric '{key}'")
   if len(series) > 1:
@@ -74,13 +92,14 @@ def rep(workdirs, out, title=None):
   plt = _pyplot()
   fig, axes = plt.subplots(2, 3, figsize=(11, 5.6))
   found = False
+  runs = seed_runs(workdirs)
   for ax, key in zip(axes.flat, REP_KEYS):
-    for wd in workdirs:
-      recs = [r for r in metrics_lib.read_metrics(wd) if key in r]
+    for wd, seed in runs:
+      recs = [r for r in layout.read_metrics(wd, seed) if key in r]
       if recs:
         found = True
         ax.plot([r["step"] for r in recs], [float(r[key]) for r in recs], marker="o", ms=3, lw=1,
-                label=str(wd) if len(workdirs) > 1 else None)
+                label=_label(wd, seed, True) if len(runs) > 1 else None)
     ax.set_title(key, fontsize=9)
     ax.set_xlabel("environment steps", fontsize=8)
     ax.grid(alpha=0.3)
@@ -88,7 +107,7 @@ def rep(workdirs, out, title=None):
       ax.set_yscale("log")
   if not found:
     raise ValueError("no workdir has rep/* metrics (they are logged at evaluations when eval.health_frames > 0)")
-  if len(workdirs) > 1:
+  if len(runs) > 1:
     axes.flat[0].legend(fontsize=7)
   fig.suptitle(title or "representation health on held-out random-policy frames", fontsize=10)
   fig.tight_layout()

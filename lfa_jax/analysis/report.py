@@ -27,7 +27,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from lfa_jax.run import metrics as metrics_lib
+from lfa_jax.run import layout
 from lfa_jax.analysis import stats
 
 KEY = "eval/return_mean"
@@ -56,7 +56,7 @@ def load_variant(workdir: Path, seeds=None) -> dict:
   total = int(summary.get("total_steps") or config.get("train", {}).get("total_steps", 0))
   finals, curves, missing = {}, {}, {}
   for s in expected:
-    recs = [r for r in metrics_lib.read_metrics(workdir / f"seed_{s}") if KEY in r]
+    recs = [r for r in layout.read_metrics(workdir, s) if KEY in r]
     if not recs:
       missing[s] = "no evaluation"
       continue
