@@ -173,68 +173,18 @@ def param_counts(params: nets.Params) -> dict:
 
 # ----------------------------------------------------------------------------- in the training loop
 
-STAGE = "train"
-
-
 def build_state(config):
   """A fresh single-seed train state of `config` (for restoring a checkpoint)."""
   return build(config, stack.stack_obs_shape(config), envs_lib.action_space_of(config))
 
 
-class Agent:
-  """ppo_stack over `seeds` in lockstep (the `lfa_jax.run.loop.Agent` interface)."""
+class Agent(stack.StackAgent):
+  """ppo_stack over `seeds` in lockstep: a rollout per seed, then one PPO update over the seed axis."""
 
   algo = ALGO
-
-  def __init__(self, config, seeds: Sequence[int], seed_exec: str):
-    if config.algo != ALGO:
-      raise ValueError(f"the {ALGO} agent trains algo {ALGO!r}, the config says {config.algo!r}")
-    self.config = config
-    self.configs = [seeds_lib.seed_config(config, s) for s in seeds]
-    self.n = len(self.configs)
-    cfg = rl.freeze_config(config)
-    self.steps = seeds_lib.SeedSteps(self.n, seed_exec, update=lambda s, r: update_step(s, r, cfg))
-    self.runs = stack.make_seeds(self.configs)
-    self.host = {"iterations": 0}
-
-  def init_state(self):
-    run = self.runs[0]
-    state = seeds_lib.stack([build(c, run.obs_shape, run.vec.single_action_space) for c in self.configs])
-    for r in self.runs:
-      r.reset()
-    return state
-
-  def stages(self) -> list[loop.Stage]:
-    t = self.config.train
-    return [loop.Stage(STAGE, self._iteration, lambda steps: steps >= t.total_steps,
-                       save_every=int(self.config.log.checkpoint_every), evaluates=True)]
-
-  def params(self, state) -> list:
-    return seeds_lib.unstack(state.params, self.n)
-
-  def evaluate(self, state, seed_set: str = "select") -> list[np.ndarray]:
-    return [run.evaluate(act_deterministic, p, seed_set) for run, p in zip(self.runs, self.params(state))]
-
-  def on_evaluate(self, state, env_steps: int) -> list[dict]:
-    return [{} for _ in self.runs]
-
-  def state_dict(self) -> dict:
-    return {"shared": dict(self.host), "per_seed": [{"rng": r.rng.bit_generator.state} for r in self.runs]}
-
-  def load_state_dict(self, state: dict) -> None:
-    self.host.update(state["shared"])
-    for run, h in zip(self.runs, state["per_seed"]):
-      run.rng.bit_generator.state = h["rng"]
-
-  def replay_state(self):
-    return None
-
-  def load_replay_state(self, replays) -> None:
-    pass
-
-  def close(self) -> None:
-    for run in self.runs:
-      run.close()
+  build = staticmethod(build)
+  update_step = staticmethod(update_step)
+  act_deterministic = staticmethod(act_deterministic)
 
   def _noise(self, env_steps: int) -> jax.Array:
     t = self.config.train
@@ -270,7 +220,7 @@ class Agent:
     noise_std = np.full((t_len, n), 0.0 if spec.discrete else noise, np.float32)
     return StackRollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
 
-  def _iteration(self, state, env_steps: int):
+  def iteration(self, state, env_steps: int):
     tick = time.perf_counter()
     noise = self._noise(env_steps)
     rollouts = [self._collect(run, p, noise, seeds_lib.actor_key(run.seed, self.host["iterations"]))

@@ -378,63 +378,30 @@ def param_counts(params: SACParams) -> dict:
 
 # ----------------------------------------------------------------------------- in the training loop
 
-STAGE = "train"
-
-
 def build_state(config):
   """A fresh single-seed train state of `config` (for restoring a checkpoint)."""
   return build(config, stack.stack_obs_shape(config), envs_lib.action_space_of(config))
 
 
-class Agent:
-  """sac_stack over `seeds` in lockstep (the `lfa_jax.run.loop.Agent` interface)."""
+class Agent(stack.StackAgent):
+  """sac_stack over `seeds` in lockstep: every vector step of every seed goes to its replay, and each
+  update it owes serves all seeds at once."""
 
   algo = ALGO
+  build = staticmethod(build)
+  update_step = staticmethod(update_step)
+  act_deterministic = staticmethod(act_deterministic)
 
   def __init__(self, config, seeds: Sequence[int], seed_exec: str):
-    if config.algo != ALGO:
-      raise ValueError(f"the {ALGO} agent trains algo {ALGO!r}, the config says {config.algo!r}")
-    self.config = config
-    self.configs = [seeds_lib.seed_config(config, s) for s in seeds]
-    self.n = len(self.configs)
-    cfg = rl.freeze_config(config)
-    self.steps = seeds_lib.SeedSteps(self.n, seed_exec, update=lambda s, b: update_step(s, b, cfg))
-    self.runs = stack.make_seeds(self.configs)
+    super().__init__(config, seeds, seed_exec)
     spec = self.runs[0].action_spec
     t = config.train
     self.replays = [framestack.StackReplay(int(t.replay_capacity), int(t.num_envs), run.vec.obs_shape, run.k,
                                            () if spec.discrete else (spec.size,),
                                            np.int32 if spec.discrete else np.float32) for run in self.runs]
-    self.host = {"iterations": 0}
 
-  def init_state(self):
-    run = self.runs[0]
-    state = seeds_lib.stack([build(c, run.obs_shape, run.vec.single_action_space) for c in self.configs])
-    for r, replay in zip(self.runs, self.replays):
-      replay.start(r.reset())
-    return state
-
-  def stages(self) -> list[loop.Stage]:
-    t = self.config.train
-    return [loop.Stage(STAGE, self._iteration, lambda steps: steps >= t.total_steps,
-                       save_every=int(self.config.log.checkpoint_every), evaluates=True)]
-
-  def params(self, state) -> list:
-    return seeds_lib.unstack(state.params, self.n)
-
-  def evaluate(self, state, seed_set: str = "select") -> list[np.ndarray]:
-    return [run.evaluate(act_deterministic, p, seed_set) for run, p in zip(self.runs, self.params(state))]
-
-  def on_evaluate(self, state, env_steps: int) -> list[dict]:
-    return [{} for _ in self.runs]
-
-  def state_dict(self) -> dict:
-    return {"shared": dict(self.host), "per_seed": [{"rng": r.rng.bit_generator.state} for r in self.runs]}
-
-  def load_state_dict(self, state: dict) -> None:
-    self.host.update(state["shared"])
-    for run, h in zip(self.runs, state["per_seed"]):
-      run.rng.bit_generator.state = h["rng"]
+  def on_reset(self, run, first_obs) -> None:
+    self.replays[self.runs.index(run)].start(first_obs)
 
   def replay_state(self) -> list[dict]:
     return [replay.state_dict() for replay in self.replays]
@@ -443,11 +410,7 @@ class Agent:
     for replay, r in zip(self.replays, replays):
       replay.load_state_dict(r)
 
-  def close(self) -> None:
-    for run in self.runs:
-      run.close()
-
-  def _iteration(self, state, env_steps: int):
+  def iteration(self, state, env_steps: int):
     cfg = self.config
     n, sac = int(cfg.train.num_envs), cfg.sac
     tick0 = time.perf_counter()

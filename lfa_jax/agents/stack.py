@@ -21,9 +21,11 @@ import numpy as np
 
 from lfa_jax import envs as envs_lib
 from lfa_jax import hardware
+from lfa_jax import rl
 from lfa_jax.run import evaluation
 from lfa_jax.nets import networks as nets
 from lfa_jax.data import framestack
+from lfa_jax.run import loop
 from lfa_jax.run import seeds as seeds_lib
 from lfa_jax.envs.vector import VectorEnv
 
@@ -134,3 +136,73 @@ def make_seeds(configs: Sequence) -> list[StackSeed]:
       s.close()
     raise
   return out
+
+
+class StackAgent:
+  """What both frame-stack agents are in the training loop (`lfa_jax.run.loop.Agent`): one stage,
+  `train`, of `iteration` steps; each seed's `StackSeed`; greedy evaluation on the stacks.
+
+  A subclass sets `algo`, `build(config, obs_shape, action_space)`, `update_step(state, batch,
+  frozen_config)` and `act_deterministic(params, stacks)`, and implements `iteration`.
+  """
+
+  algo = ""
+  STAGE = "train"
+
+  def __init__(self, config, seeds: Sequence[int], seed_exec: str):
+    if config.algo != self.algo:
+      raise ValueError(f"the {self.algo} agent trains algo {self.algo!r}, the config says {config.algo!r}")
+    self.config = config
+    self.configs = [seeds_lib.seed_config(config, s) for s in seeds]
+    self.n = len(self.configs)
+    cfg = rl.freeze_config(config)
+    step = type(self).update_step
+    self.steps = seeds_lib.SeedSteps(self.n, seed_exec, update=lambda s, b: step(s, b, cfg))
+    self.runs = make_seeds(self.configs)
+    self.host = {"iterations": 0}
+
+  def init_state(self):
+    run = self.runs[0]
+    state = seeds_lib.stack([type(self).build(c, run.obs_shape, run.vec.single_action_space) for c in self.configs])
+    for r in self.runs:
+      self.on_reset(r, r.reset())
+    return state
+
+  def on_reset(self, run: StackSeed, first_obs: np.ndarray) -> None:
+    """Called with each seed's first frames."""
+
+  def stages(self) -> list:
+    t = self.config.train
+    return [loop.Stage(self.STAGE, self.iteration, lambda steps: steps >= t.total_steps,
+                       save_every=int(self.config.log.checkpoint_every), evaluates=True)]
+
+  def iteration(self, state, env_steps: int):
+    raise NotImplementedError
+
+  def params(self, state) -> list:
+    return seeds_lib.unstack(state.params, self.n)
+
+  def evaluate(self, state, seed_set: str = "select") -> list[np.ndarray]:
+    act = type(self).act_deterministic
+    return [run.evaluate(act, p, seed_set) for run, p in zip(self.runs, self.params(state))]
+
+  def on_evaluate(self, state, env_steps: int) -> list[dict]:
+    return [{} for _ in self.runs]
+
+  def state_dict(self) -> dict:
+    return {"shared": dict(self.host), "per_seed": [{"rng": r.rng.bit_generator.state} for r in self.runs]}
+
+  def load_state_dict(self, state: dict) -> None:
+    self.host.update(state["shared"])
+    for run, h in zip(self.runs, state["per_seed"]):
+      run.rng.bit_generator.state = h["rng"]
+
+  def replay_state(self):
+    return None
+
+  def load_replay_state(self, replays) -> None:
+    pass
+
+  def close(self) -> None:
+    for run in self.runs:
+      run.close()
