@@ -36,9 +36,9 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 from lfa_jax import config as config_lib  # noqa: E402  (after the rank-promotion switch)
-from lfa_jax import learner as learner_lib  # noqa: E402
-from lfa_jax import losses  # noqa: E402
-from lfa_jax import networks as nets  # noqa: E402
+from lfa_jax.agents import learner as learner_lib  # noqa: E402
+from lfa_jax.nets import networks as nets  # noqa: E402
+from lfa_jax.rl import losses  # noqa: E402
 
 SMALL_OBS = (16, 16, 1)
 DISCRETE = nets.ActionSpec("discrete", 3)

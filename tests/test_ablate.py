@@ -1,4 +1,4 @@
-"""lfa_jax.ablate (bin/ablate.py): baselines as variants of the LFA experiment, and its errors on bad input."""
+"""lfa_jax.run.ablate (bin/ablate.py): baselines as variants of the LFA experiment, and its errors on bad input."""
 
 import json
 import subprocess
@@ -7,8 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from lfa_jax import ablate, cli
+from lfa_jax import cli
 from lfa_jax import config as config_lib
+from lfa_jax import presets
+from lfa_jax.run import ablate
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--config.train.total_steps=512", "--config.eval.every=512", "--config.eval.episodes=2",
@@ -27,7 +29,7 @@ def _ablate(*args, cwd=ROOT):
     ("ppo_stack", "0,42,0", "duplicate seed(s) [0]"),
 ])
 def test_bad_variants_fail_before_anything_trains(tmp_path, capsys, variants, seeds, message):
-  base = config_lib.load_config_file(f"{ROOT / 'configs' / 'experiment.py'}:smoke")
+  base = presets.load_config_file(f"{ROOT / 'configs' / 'experiment.py'}:smoke")
   status = cli.call(ablate.run, base, variants.split(","), seeds.split(","), str(tmp_path / "w"), False)
   assert status == 2
   assert message in capsys.readouterr().err
@@ -52,6 +54,10 @@ def test_a_baseline_variant_trains_resumes_and_reports(tmp_path):
   assert saved["train"]["total_steps"] == 512  # the overrides reach the baseline
   for s in (0, 1):
     assert json.loads((folder / f"seed_{s}" / "config.json").read_text())["seed"] == s
+    assert (folder / f"seed_{s}" / "metrics.jsonl").exists()
+  # The one workdir layout of every algorithm (`lfa_jax.run.layout`): one checkpoint of both seeds, stacked.
+  assert json.loads((folder / "seeds.json").read_text()) == {"seeds": [0, 1]}
+  assert (folder / "checkpoints").is_dir() and not list(folder.glob("seed_*/checkpoints"))
   assert json.loads((tmp_path / "ablate" / "ablate.json").read_text())["variants"] == ["ppo_stack"]
   again = _ablate(*args)
   assert again.returncode == 0 and "ppo_stack: finished earlier" in again.stdout

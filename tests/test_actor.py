@@ -1,4 +1,4 @@
-"""Tests for lfa_jax.actor and lfa_jax.vector with scripted CountingEnvs.
+"""Tests for lfa_jax.agents.actor and lfa_jax.envs.vector with scripted CountingEnvs.
 
 Frames encode (env, episode, t, last action), so every check below is exact:
 successor relations, autoreset, the bootstrap values of truncated episodes and
@@ -15,9 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfa_jax.actor import Actor, ActOutput, Rollout, rollout_targets
-from lfa_jax.replay import ReplayBuffer
-from lfa_jax.vector import CountingEnv, VectorEnv
+from lfa_jax.agents.actor import Actor, ActOutput, Rollout, rollout_targets
+from lfa_jax.data.replay import ReplayBuffer
+from lfa_jax.envs.vector import CountingEnv, VectorEnv
 
 D = 4  # latent width of the stand-in act_fn
 
@@ -431,7 +431,7 @@ def test_a_crashed_step_has_no_advantage_and_is_masked_out():
 
 
 def test_ppo_leaves_masked_samples_out_of_every_term(small_params, batches, action_specs):
-  from lfa_jax import losses
+  from lfa_jax.rl import losses
   spec = action_specs["discrete"]
   params = small_params["discrete"]
   m = 8
@@ -454,7 +454,7 @@ def test_ppo_leaves_masked_samples_out_of_every_term(small_params, batches, acti
 
 
 def test_ppo_update_ignores_what_a_masked_step_holds(learners, fresh_state, batches, host_copy):
-  from lfa_jax import networks as nets
+  from lfa_jax.nets import networks as nets
   learner = learners["discrete"]
   ro = batches.rollout(nets.ActionSpec("discrete", 3))
   mask = np.ones_like(ro.rewards)

@@ -1,5 +1,7 @@
 """Frame-stack baselines: stacking and replay at episode ends, SAC maths against hand and numerical
-computations, target and temperature updates, PPO gradients into the CNN, bad input, and short learning runs."""
+computations, target and temperature updates, PPO gradients into the CNN, bad input, and short learning runs
+in the training loop (`lfa_jax.run.loop`, agents `lfa_jax.agents.ppo_stack` / `sac_stack`), seeds in lockstep
+included."""
 
 import json
 
@@ -9,10 +11,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax import agents
 from lfa_jax import config as config_lib
-from lfa_jax import export, losses, metrics, networks as nets, toy, trainer
-from lfa_jax.baselines import framestack, ppo_stack, sac_stack
+from lfa_jax import presets
+from lfa_jax import rl
+from lfa_jax.agents import ppo_stack, sac_stack
+from lfa_jax.data import framestack
+from lfa_jax.envs import toy
+from lfa_jax.nets import networks as nets
+from lfa_jax.rl import losses
+from lfa_jax.run import checkpoint as ckpt_lib
+from lfa_jax.run import export, metrics
+from lfa_jax.run import layout, loop
+from lfa_jax.run import seeds as seeds_lib
 
 from conftest import small_config
 
@@ -351,7 +362,7 @@ def test_stack_size_below_one_is_rejected():
 
 
 def _tiny(name, **over):
-  c = config_lib.load_config_file(name)
+  c = presets.load_config_file(name)
   c.train.total_steps = 512
   c.eval.every = 512
   c.eval.episodes = 2
@@ -364,20 +375,29 @@ def _tiny(name, **over):
 
 def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
   wd = tmp_path / "ppo"
-  summary = ppo_stack.train(_tiny("smoke,ppo_stack"), str(wd), progress=False)
+  summary = loop.train(_tiny("smoke,ppo_stack"), str(wd), progress=False)
   assert summary["env_steps"] == 512 and json.loads((wd / "config.json").read_text())["algo"] == "ppo_stack"
-  config, params, _ = ppo_stack.load(wd)
+  assert summary["algo"] == "ppo_stack" and summary["stage"] == loop.DONE
+  config, params, _ = layout.load_params(wd)
   assert config.algo == "ppo_stack" and params.spec.obs_shape == (32, 32, 4)
+  before = sorted(p.name for p in (wd / "checkpoints").iterdir())
   with pytest.raises(ckpt_lib.CheckpointError, match="algo 'ppo_stack', but it is being loaded as 'sac_stack'"):
-    sac_stack.load(wd)
+    loop.train(_tiny("smoke,sac_stack"), str(wd), progress=False)
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
     export.load_agent(wd)
-  with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'sac_stack'"):
-    sac_stack.train(_tiny("smoke,sac_stack"), str(wd), progress=False)
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
-    trainer.Trainer(_tiny("smoke", **{"train.pretrain_steps": 256}), str(wd), progress=False)
-  with pytest.raises(ValueError, match="frame-stack baseline"):
-    trainer.train(_tiny("smoke,ppo_stack"), str(tmp_path / "other"), progress=False)
+    loop.train(_tiny("smoke", **{"train.pretrain_steps": 256}), str(wd), progress=False)
+  assert sorted(p.name for p in (wd / "checkpoints").iterdir()) == before
+
+
+@pytest.mark.parametrize("algo, other", [("lfa", "smoke,ppo_stack"), ("ppo_stack", "smoke"),
+                                         ("sac_stack", "smoke,ppo_stack")])
+def test_each_agent_trains_its_own_algo_only(algo, other):
+  """The loop picks the agent by config.algo (`agents.make_agent`); an agent given another algo's config refuses it
+  (as the LFA trainer refused a frame-stack baseline's config)."""
+  with pytest.raises(ValueError, match=f"trains algo .{algo}."):
+    agent = agents.module(algo).Agent(_tiny(other), [0], "loop")
+    agent.close()
 
 
 def test_workdirs_from_before_algo_existed_still_resume(tmp_path):
@@ -398,47 +418,65 @@ def test_workdirs_from_before_algo_existed_still_resume(tmp_path):
 
 
 def _late_eval(wd):
-  return [r["eval/return_mean"] for r in metrics.read_metrics(wd) if "eval/return_mean" in r]
+  return [r["eval/return_mean"] for r in layout.read_metrics(wd) if "eval/return_mean" in r]
 
 
 @pytest.mark.slow
 def test_sac_stack_learns_the_toy_motion_task_and_resumes(tmp_path):
   """4 frames reveal the square's heading; one frame cannot (random 16, best single frame ~16.2, optimum 31.5)."""
   c = _tiny("smoke,sac_stack", **{"train.total_steps": 1280, "eval.every": 1280, "log.checkpoint_every": 640})
-  summary = sac_stack.train(c, str(tmp_path / "sac"), progress=False)
+  summary = loop.train(c, str(tmp_path / "sac"), progress=False)
   print("sac_stack toy:", summary)
   assert summary["env_steps"] == 1280
-  assert summary["last_eval"] > toy.single_frame_return(32, 32) + 8.0
+  assert summary["last_eval"][str(c.seed)] > toy.single_frame_return(32, 32) + 8.0
   # Resuming with a larger budget continues from the checkpoint, replay included.
   c.train.total_steps = 1536
-  again = sac_stack.Trainer(c, str(tmp_path / "sac"), progress=False)
-  assert again.env_steps == 1280 and len(again.replay) > 1000
-  again.vec.close()
-  again.metrics.close()
-  again.checkpointer.close()
+  again = loop.Loop(agents.make_agent, c, str(tmp_path / "sac"), progress=False)
+  assert again.env_steps == 1280 and len(again.agent.replays[0]) > 1000
+  more = again.run()
+  assert more["env_steps"] == 1536 and more["stage"] == loop.DONE
+  assert max(r["step"] for r in layout.read_metrics(tmp_path / "sac") if "sac/critic_loss" in r) == 1536
 
 
 @pytest.mark.slow
 def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
   c = _tiny("smoke,ppo_stack", **{"train.total_steps": 8192, "eval.every": 8192, "log.checkpoint_every": 8192,
                                   "eval.episodes": 8})
-  summary = ppo_stack.train(c, str(tmp_path / "ppo"), progress=False)
+  summary = loop.train(c, str(tmp_path / "ppo"), progress=False)
   print("ppo_stack toy:", summary)
   assert summary["env_steps"] == 8192
-  assert summary["last_eval"] > toy.single_frame_return(32, 32) + 6.0
+  assert summary["last_eval"][str(c.seed)] > toy.single_frame_return(32, 32) + 6.0
 
 
-def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack(tmp_path):
+def _first_rollout(c, patch=None) -> ppo_stack.StackRollout:
+  """The rollout the first update of a one-seed ppo_stack agent learns from (its stage's first step).
+
+  `patch(agent)` may change the agent (its envs) before that step.
+  """
+  agent = agents.make_agent(c, [c.seed], "loop")
+  try:
+    state = agent.init_state()
+    if patch is not None:
+      patch(agent)
+    update, seen = agent.steps.update, []
+
+    def recording(states, rollouts, active=None):
+      seen.append(jax.device_get(rollouts))
+      return update(states, rollouts, active=active)
+    agent.steps.update = recording
+    (stage,) = agent.stages()
+    stage.step(state, 0)
+  finally:
+    agent.close()
+  assert len(seen) == 1
+  return jax.tree_util.tree_map(lambda a: np.asarray(a)[0], seen[0])  # seed 0 of the stacked rollouts
+
+
+def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack():
   """Toy episodes truncate every 32 steps in all envs at once: discounts 0 there, a value bootstrap in the
   reward, and the next stack holds only the new episode's first frame."""
   c = _tiny("smoke,ppo_stack")
-  tr = ppo_stack.Trainer(c, str(tmp_path / "ro"), progress=False)
-  try:
-    ro = tr.collect()
-  finally:
-    tr.vec.close()
-    tr.metrics.close()
-    tr.checkpointer.close()
+  ro = _first_rollout(c)
   t_len, n = c.train.rollout_len, c.train.num_envs
   chex.assert_shape(ro.obs, (t_len, n, 32, 32, K))
   ends = np.arange(t_len) % 32 == 31
@@ -454,33 +492,77 @@ def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack(t
   assert not all(np.array_equal(ro.obs[5][..., j], ro.obs[5][..., 0]) for j in range(1, K))
 
 
-def test_train_seeds_writes_a_variant_folder_that_resumes(tmp_path):
-  from lfa_jax import baselines
+def test_a_baseline_of_several_seeds_is_one_workdir_that_resumes(tmp_path):
+  """Two sac_stack seeds train in one workdir of the one layout (`lfa_jax.run.layout`): one stacked checkpoint,
+  each seed's config and log under seed_<s>/; it resumes, and other seeds or another algo are refused."""
+  from lfa_jax.run import evaluate as evaluate_lib
   c = _tiny("smoke,sac_stack", **{"train.total_steps": 256, "eval.every": 256, "eval.episodes": 1})
-  out = baselines.train_seeds(c, [0, 42], tmp_path, progress=False)
+  out = loop.train(c, str(tmp_path), seeds=[0, 42], progress=False)
   assert out["env_steps"] == 256 and out["seeds"] == [0, 42] and not out["stopped"]
   assert sorted(out["last_eval"]) == ["0", "42"] and out["seed_exec"] == "loop"
   for s in (0, 42):
     saved = json.loads((tmp_path / f"seed_{s}" / "config.json").read_text())
     assert saved["seed"] == s and saved["algo"] == "sac_stack"
-    assert any("eval/return_mean" in r for r in metrics.read_metrics(tmp_path / f"seed_{s}"))
+    assert any("eval/return_mean" in r for r in layout.read_metrics(tmp_path, seed=s))
   # The folder layout bin/report.py reads, as for an LFA variant.
   assert json.loads((tmp_path / "seeds.json").read_text()) == {"seeds": [0, 42]}
   assert json.loads((tmp_path / "summary.json").read_text())["total_steps"] == 256
   assert json.loads((tmp_path / "config.json").read_text())["algo"] == "sac_stack"
+  # One stacked checkpoint at the top, no per-seed workdirs.
+  assert (tmp_path / "checkpoints").is_dir() and not list(tmp_path.glob("seed_*/checkpoints"))
   assert c.seed == 0  # the caller's config is not mutated
+  # Each seed evaluates from the one workdir.
+  for i, s in enumerate((0, 42)):
+    config, _, source = layout.load_params(tmp_path, i)
+    assert config.seed == s and f"seed {s}" in source
+  ev = evaluate_lib.evaluate_baseline(tmp_path, seeds=[5], seed_index=1)
+  assert ev["algo"] == "sac_stack" and len(ev["returns"]) == 1 and "seed 42" in ev["source"]
   # Running again resumes: finished seeds train no further.
-  again = baselines.train_seeds(c, [0, 42], tmp_path, progress=False)
+  again = loop.train(c, str(tmp_path), seeds=[0, 42], progress=False)
   assert again["env_steps"] == 256 and again["last_eval"] == out["last_eval"]
   with pytest.raises(ckpt_lib.CheckpointError, match="holds seeds"):
-    baselines.train_seeds(c, [0, 7], tmp_path, progress=False)
-  with pytest.raises(ValueError, match="trains the baselines"):
-    baselines.train_seeds(_tiny("smoke"), [0], tmp_path / "lfa", progress=False)
+    loop.train(c, str(tmp_path), seeds=[0, 7], progress=False)
+  with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
+    loop.train(_tiny("smoke", **{"train.pretrain_steps": 256}), str(tmp_path), seeds=[0, 42], progress=False)
+
+
+def test_older_baseline_layouts_still_evaluate_but_do_not_resume(tmp_path):
+  """A single baseline run of the layout before `lfa_jax.run.layout` (an unstacked checkpoint at the top), and
+  a bin/ablate.py folder of per-seed workdirs (seed_<s>/checkpoints): both evaluate; resuming is refused."""
+  from lfa_jax.run import evaluate as evaluate_lib
+  c = _tiny("smoke,ppo_stack")
+  state = agents.module("ppo_stack").build_state(c)
+
+  def old_run(wd, config):
+    ckpt_lib.write_config(wd, config)
+    ckpt = ckpt_lib.Checkpointer(wd)
+    ckpt.save(1, state, {"algo": "ppo_stack", "env_steps": 512}, eval_return=3.0)
+    ckpt.close()
+    (wd / metrics.METRICS_FILE).write_text(json.dumps({"step": 512, "eval/return_mean": 3.0}) + "\n")
+
+  single, folder = tmp_path / "single", tmp_path / "folder"
+  old_run(single, c)
+  ckpt_lib.write_config(folder, c)
+  (folder / "seeds.json").write_text(json.dumps({"seeds": [0]}))
+  old_run(folder / "seed_0", c)
+  files = lambda wd: sorted((str(p.relative_to(wd)), p.stat().st_mtime_ns) for p in wd.rglob("*"))
+  for wd, seeds in ((single, None), (folder, [0])):
+    before = files(wd)
+    with pytest.raises(ckpt_lib.CheckpointError, match="older layout"):
+      loop.train(c, str(wd), seeds=seeds, progress=False)
+    assert files(wd) == before
+    config, params, source = layout.load_params(wd)
+    assert config.algo == "ppo_stack" and "env step 512" in source
+    for a, b in zip(_leaves(params), _leaves(state.params), strict=True):
+      np.testing.assert_array_equal(a, b)
+    ev = evaluate_lib.evaluate_baseline(wd, seeds=[5])
+    assert ev["algo"] == "ppo_stack" and len(ev["returns"]) == 1
+  assert layout.read_metrics(single) == [{"step": 512, "eval/return_mean": 3.0}]
 
 
 @pytest.mark.parametrize("algo", ["ppo_stack", "sac_stack"])
 def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
-  lfa = config_lib.load_config_file("takecover,cpu")
+  lfa = presets.load_config_file("takecover,cpu")
   c = config_lib.baseline_config(lfa, algo)
   assert (c.algo, c.env.frame_stack, c.train.pretrain_steps, c.train.pretrain_epochs) == (algo, 4, 0, 0)
   for key in ("env_name", "seed"):
@@ -492,8 +574,8 @@ def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
   # The baseline presets are this function of the LFA ones.
   for env in ("takecover", "carracing", "defendline"):
     for suffix in ("", ",cpu"):
-      assert (config_lib.load_config_file(f"{env},{algo}{suffix}").to_dict()
-              == config_lib.baseline_config(config_lib.load_config_file(f"{env}{suffix}"), algo).to_dict())
+      assert (presets.load_config_file(f"{env},{algo}{suffix}").to_dict()
+              == config_lib.baseline_config(presets.load_config_file(f"{env}{suffix}"), algo).to_dict())
   with pytest.raises(ValueError, match="not a frame-stack baseline"):
     config_lib.baseline_config(lfa, "dreamer")
 
@@ -518,85 +600,101 @@ def _leaves(tree):
   return jax.tree_util.tree_leaves(jax.device_get(tree))
 
 
+@pytest.fixture(scope="module")
+def lockstep_alone(tmp_path_factory):
+  """Per algo, seed 42 trained alone (S = 1, the single-seed jit): its params and untimed metrics."""
+  out = {}
+
+  def get(algo):
+    if algo not in out:
+      wd = tmp_path_factory.mktemp(f"alone_{algo}")
+      loop.train(_lockstep_config(algo), str(wd), progress=False, seed_exec="loop")
+      _, params, _ = layout.load_params(wd)
+      out[algo] = (params, [{k: v for k, v in r.items() if not k.startswith(UNTIMED)}
+                            for r in layout.read_metrics(wd)])
+    return out[algo]
+  return get
+
+
+@pytest.mark.parametrize("seed_exec", ["vmap", pytest.param("map", marks=pytest.mark.slow),
+                                       pytest.param("loop", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("algo", ["ppo_stack", "sac_stack"])
-def test_a_seed_trained_in_lockstep_equals_it_alone(tmp_path, algo):
-  """A vmapped seed axis gives each seed the run it has alone, up to float rounding (lax.map: the next test)."""
-  from lfa_jax import baselines
-  mod = baselines.module(algo)
-  baselines.train(_lockstep_config(algo), str(tmp_path / "alone"), progress=False)
-  _, want_params, _ = mod.load(tmp_path / "alone")
-  want_metrics = [{k: v for k, v in r.items() if not k.startswith(UNTIMED)}
-                  for r in metrics.read_metrics(tmp_path / "alone")]
-  for seed_exec in ("vmap",):
-    folder = tmp_path / seed_exec
-    out = baselines.train_seeds(_lockstep_config(algo, seed=0), LOCKSTEP_SEEDS, folder, progress=False,
-                                seed_exec=seed_exec)
-    assert out["seed_exec"] == seed_exec and out["env_steps"] == _lockstep_config(algo).train.total_steps
-    _, got_params, _ = mod.load(folder / "seed_42")
-    for a, b in zip(_leaves(got_params), _leaves(want_params), strict=True):
-      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=f"{algo} {seed_exec}")
-    got_metrics = [{k: v for k, v in r.items() if not k.startswith(UNTIMED)}
-                   for r in metrics.read_metrics(folder / "seed_42")]
-    assert [sorted(r) for r in got_metrics] == [sorted(r) for r in want_metrics]
-    for g, w in zip(got_metrics, want_metrics):
-      for k in w:
-        np.testing.assert_allclose(g[k], w[k], rtol=1e-4, atol=1e-5, err_msg=f"{algo} {seed_exec} {k}")
-    # Seed 0 is another run, not a copy of seed 42.
-    _, other, _ = mod.load(folder / "seed_0")
-    assert not all(np.array_equal(a, b) for a, b in zip(_leaves(other.encoder), _leaves(got_params.encoder)))
-  # A lockstep folder resumes with a loop, and a finished seed trains no further.
-  again = baselines.train_seeds(_lockstep_config(algo, seed=0), LOCKSTEP_SEEDS, tmp_path / "vmap", progress=False,
-                                seed_exec="loop")
-  assert again["env_steps"] == out["env_steps"] and again["seed_exec"] == "loop"
+def test_a_seed_trained_in_lockstep_equals_it_alone(tmp_path, lockstep_alone, algo, seed_exec):
+  """A seed axis gives each seed the run it has alone, up to float rounding, for each seed_exec."""
+  want_params, want_metrics = lockstep_alone(algo)
+  folder = tmp_path / seed_exec
+  out = loop.train(_lockstep_config(algo, seed=0), str(folder), seeds=LOCKSTEP_SEEDS, progress=False,
+                   seed_exec=seed_exec)
+  assert out["seed_exec"] == seed_exec and out["env_steps"] == _lockstep_config(algo).train.total_steps
+  config, got_params, _ = layout.load_params(folder, LOCKSTEP_SEEDS.index(42))
+  assert config.seed == 42
+  for a, b in zip(_leaves(got_params), _leaves(want_params), strict=True):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=f"{algo} {seed_exec}")
+  got_metrics = [{k: v for k, v in r.items() if not k.startswith(UNTIMED)}
+                 for r in layout.read_metrics(folder, seed=42)]
+  assert [sorted(r) for r in got_metrics] == [sorted(r) for r in want_metrics]
+  for g, w in zip(got_metrics, want_metrics):
+    for k in w:
+      np.testing.assert_allclose(g[k], w[k], rtol=1e-4, atol=1e-5, err_msg=f"{algo} {seed_exec} {k}")
+  # Seed 0 is another run, not a copy of seed 42.
+  _, other, _ = layout.load_params(folder, LOCKSTEP_SEEDS.index(0))
+  assert not all(np.array_equal(a, b) for a, b in zip(_leaves(other.encoder), _leaves(got_params.encoder)))
+  if seed_exec == "vmap":
+    # A lockstep folder resumes with a loop, and a finished seed trains no further.
+    again = loop.train(_lockstep_config(algo, seed=0), str(folder), seeds=LOCKSTEP_SEEDS, progress=False,
+                       seed_exec="loop")
+    assert again["env_steps"] == out["env_steps"] and again["seed_exec"] == "loop"
 
 
-def test_a_lockstep_update_matches_per_seed_updates():
-  """One sac_stack update vmapped and lax.mapped over two states equals each state's own update."""
-  from lfa_jax.baselines import common
+@pytest.mark.parametrize("seed_exec", seeds_lib.SEED_EXECS)
+def test_a_lockstep_update_matches_per_seed_updates(seed_exec):
+  """One sac_stack update over the seed axis of two states (`run.seeds.SeedSteps`) equals each state's own update."""
   rng = np.random.default_rng(0)
   c, s0 = _sac_state("discrete")
   s1 = s0.replace(key=jax.random.PRNGKey(7))  # another seed's learner key
   b0, b1 = _transitions(rng, "discrete"), _transitions(rng, "discrete")
-  single = sac_stack.make_update(c)
+  cfg = rl.freeze_config(c)
+  single = jax.jit(lambda s, b: sac_stack.update_step(s, b, cfg), donate_argnums=0)  # one seed's own update
   want = [single(jax.tree_util.tree_map(jnp.copy, s), b) for s, b in ((s0, b0), (s1, b1))]
-  for axis in ("vmap", "map"):
-    states, metrics_ = sac_stack.make_update(c, axis)(common.stack_trees([s0, s1]), common.stack_trees([b0, b1], np))
-    chex.assert_tree_shape_prefix(states.params.encoder, (2,))
-    for i in range(2):
-      for a, b in zip(_leaves(common.index_tree(states, i)), _leaves(want[i][0]), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=f"{axis} seed {i}")
-      np.testing.assert_allclose(metrics_["sac/critic_loss"][i], want[i][1]["sac/critic_loss"], rtol=1e-4)
-  with pytest.raises(ValueError, match="seed_axis"):
-    sac_stack.make_update(c, "pmap")
+  steps = seeds_lib.SeedSteps(2, seed_exec, update=lambda s, b: sac_stack.update_step(s, b, cfg))
+  states, metrics_ = steps.update(seeds_lib.stack([s0, s1]), seeds_lib.np_stack([b0, b1]))
+  chex.assert_tree_shape_prefix(states.params.encoder, (2,))
+  for i in range(2):
+    for a, b in zip(_leaves(seeds_lib.index(states, i)), _leaves(want[i][0]), strict=True):
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=f"{seed_exec} seed {i}")
+    np.testing.assert_allclose(metrics_["sac/critic_loss"][i], want[i][1]["sac/critic_loss"], rtol=1e-4)
+  with pytest.raises(ValueError, match="seed_exec"):
+    seeds_lib.SeedSteps(2, "pmap", update=lambda s, b: sac_stack.update_step(s, b, cfg))
 
 
-def test_ppo_stack_masks_a_crashed_step_out_of_its_update(tmp_path):
+def test_ppo_stack_masks_a_crashed_step_out_of_its_update():
   """A step lost to an env crash gets advantage 0 (reward = its own value, discount 0) and mask 0."""
   c = _tiny("smoke,ppo_stack", **{"train.rollout_len": 8})
-  tr = ppo_stack.Trainer(c, str(tmp_path / "run"), progress=False)
-  step, calls = tr.vec.step, [0]
 
-  def crashing(actions):
-    res = step(actions)
-    calls[0] += 1
-    if calls[0] == 3:  # step t = 2 of env 0 is lost, as VectorEnv reports a dead worker
-      crashed = res.crashed.copy()
-      crashed[0] = True
-      res = res._replace(crashed=crashed, reward=np.where(crashed, 0.0, res.reward),
-                         terminated=res.terminated & ~crashed, truncated=res.truncated & ~crashed)
-    return res
-  tr.vec.step = crashing
-  try:
-    ro = tr.collect()
-  finally:
-    tr.close()
+  def crash_one_step(agent):
+    vec = agent.runs[0].vec
+    step, calls = vec.step, [0]
+
+    def crashing(actions):
+      res = step(actions)
+      calls[0] += 1
+      if calls[0] == 3:  # step t = 2 of env 0 is lost, as VectorEnv reports a dead worker
+        crashed = res.crashed.copy()
+        crashed[0] = True
+        res = res._replace(crashed=crashed, reward=np.where(crashed, 0.0, res.reward),
+                           terminated=res.terminated & ~crashed, truncated=res.truncated & ~crashed)
+      return res
+    vec.step = crashing
+  ro = _first_rollout(c, crash_one_step)
   assert ro.mask[2, 0] == 0 and ro.mask.sum() == ro.mask.size - 1
   assert ro.discounts[2, 0] == 0 and ro.rewards[2, 0] == ro.values[2, 0]
 
 
-def test_a_failed_baseline_start_leaves_the_workdir_untouched(tmp_path):
-  c = _tiny("smoke,ppo_stack")
+@pytest.mark.parametrize("seeds", [None, [0, 42]])
+@pytest.mark.parametrize("algo", ["ppo_stack", "sac_stack"])
+def test_a_failed_baseline_start_leaves_the_workdir_untouched(tmp_path, algo, seeds):
+  c = _tiny(f"smoke,{algo}")
   c.env_name = "no_such_env"
   with pytest.raises(ValueError, match="unknown environment"):
-    ppo_stack.Trainer(c, str(tmp_path / "run"), progress=False)
+    loop.train(c, str(tmp_path / "run"), seeds=seeds, progress=False)
   assert not (tmp_path / "run").exists()

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from lfa_jax import checkpoint as ckpt_lib
+from lfa_jax.run import checkpoint as ckpt_lib
 
 
 def _save(ckpt, step, eval_return):

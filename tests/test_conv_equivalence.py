@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfa_jax import layers
+from lfa_jax.nets import layers
 
 
 def _flax_down(x, w, b):

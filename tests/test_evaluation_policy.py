@@ -4,12 +4,14 @@ import jax
 import numpy as np
 
 from conftest import small_config
-from lfa_jax import evaluation, learner as learner_lib, trainer
-from lfa_jax import networks as nets
+from lfa_jax import envs
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.nets import networks as nets
+from lfa_jax.run import evaluation
 
 
 def _env_fn(seed):
-  return trainer._make_env("toy", {"image_size": 32, "frame_skip": 0}, seed)
+  return envs.make_env("toy", seed=seed, image_size=32, frame_skip=0)
 
 
 def test_sampled_evaluation_is_reproducible_and_differs_from_the_greedy_one():

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from lfa_jax import config as config_lib
-from lfa_jax import hardware
-from lfa_jax import networks as nets
+from lfa_jax import hardware, presets
+from lfa_jax.nets import networks as nets
 
 # /proc/cpuinfo excerpts of the two kinds of machine (flags shortened to the ones that matter and a few more).
 XEON_NO_BF16 = """processor\t: 0
@@ -89,7 +89,7 @@ def test_validate_accepts_auto_and_make_spec_resolves_it(fake_cpu):
 
 def test_cpu_configs_default_to_auto():
   for name in ("takecover,cpu", "carracing,cpu", "defendline,cpu"):
-    assert config_lib.load_config_file(name).net.compute_dtype == "auto"
+    assert presets.load_config_file(name).net.compute_dtype == "auto"
 
 
 def test_resolve_config_records_the_machine_and_keeps_a_saved_dtype(fake_cpu, tmp_path):
@@ -111,10 +111,11 @@ def test_resolve_config_records_the_machine_and_keeps_a_saved_dtype(fake_cpu, tm
   assert hardware.resolve_config(c, tmp_path).net.compute_dtype == "bfloat16"
 
 
-def test_trainer_writes_the_resolved_dtype_and_a_resumed_run_keeps_it(fake_cpu, tmp_path):
-  from lfa_jax import trainer
+def test_the_loop_writes_the_resolved_dtype_and_a_resumed_run_keeps_it(fake_cpu, tmp_path):
+  from lfa_jax import agents
+  from lfa_jax.run import loop
 
-  c = config_lib.load_config_file("smoke")
+  c = presets.load_config_file("smoke")
   c.net.compute_dtype = "auto"
   c.train.pretrain_steps, c.train.total_steps = 512, 1024  # one Stage 2 rollout
   c.eval.episodes = 2
@@ -122,20 +123,21 @@ def test_trainer_writes_the_resolved_dtype_and_a_resumed_run_keeps_it(fake_cpu, 
   c.log.checkpoint_every = 512
   wd = tmp_path / "run"
   fake_cpu(XEON_NO_BF16)
-  trainer.train(c, str(wd), progress=False)
-  saved = json.loads((wd / "config.json").read_text())
-  assert saved["net"]["compute_dtype"] == "float32" and "Intel(R) Xeon(R) CPU @ 2.00GHz" in saved["log"]["machine"]
+  loop.train(c, str(wd), progress=False)
+  for path in (wd / "config.json", wd / f"seed_{c.seed}" / "config.json"):  # the run's and its seed's
+    saved = json.loads(path.read_text())
+    assert saved["net"]["compute_dtype"] == "float32" and "Intel(R) Xeon(R) CPU @ 2.00GHz" in saved["log"]["machine"]
   fake_cpu(XEON_AMX)
-  t = trainer.Trainer(c, str(wd), progress=False)
+  t = loop.Loop(agents.make_agent, c, str(wd), progress=False)
   try:
     assert t.resumed_from is not None
-    assert t.config.net.compute_dtype == "float32" and t.spec.compute_dtype == "float32"
+    assert t.config.net.compute_dtype == "float32" and t.agent.spec.compute_dtype == "float32"
+    assert all(sc.net.compute_dtype == "float32" for sc in t.agent.configs)
   finally:
-    t.actor.close()
-    t.metrics.close()
-    t.checkpointer.close()
-  saved = json.loads((wd / "config.json").read_text())
-  assert saved["net"]["compute_dtype"] == "float32" and "Platinum 8480+" in saved["log"]["machine"]
+    t._close()  # pylint: disable=protected-access
+  for path in (wd / "config.json", wd / f"seed_{c.seed}" / "config.json"):
+    saved = json.loads(path.read_text())
+    assert saved["net"]["compute_dtype"] == "float32" and "Platinum 8480+" in saved["log"]["machine"]
 
 
 def test_benchmark_header_warns_only_without_native_bf16():

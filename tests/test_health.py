@@ -12,14 +12,19 @@ import numpy as np
 import pytest
 
 from conftest import small_config
-from lfa_jax import health, losses, toy, trainer
-from lfa_jax import networks as nets
+from lfa_jax import envs
+from lfa_jax.analysis import diagnose, health
+from lfa_jax.envs import toy
+from lfa_jax.nets import networks as nets
+from lfa_jax.rl import losses
+from lfa_jax.run import evaluation
+from lfa_jax.run import seeds as seeds_lib
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _toy_env_fn(size=32):
-  return lambda seed: trainer._make_env("toy", {"image_size": size, "frame_skip": 0}, seed)
+  return lambda seed: envs.make_env("toy", seed=seed, image_size=size, frame_skip=0)
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +57,8 @@ def test_collect_frames_turns_a_missing_simulator_into_a_clear_error():
 def test_health_seeds_are_apart_from_training_and_evaluation():
   c = small_config()
   seeds = set(health.health_seeds(c.seed, 8))
-  assert not seeds & {trainer.train_env_seed(c, i) for i in range(8)}
-  assert not seeds & set(trainer.eval_env_seeds(c))
+  assert not seeds & {seeds_lib.train_env_seed(c, i) for i in range(8)}
+  assert not seeds & set(evaluation.env_seeds(c, "select"))
 
 
 def _numpy_reference(params, held, recon, sigma):
@@ -137,7 +142,7 @@ def test_a_workdir_without_a_decoder_is_refused(tmp_path):
   c.algo = "ppo_stack"
   (tmp_path / "config.json").write_text(json.dumps(c.to_dict()))
   with pytest.raises(health.HealthError, match="no decoder"):
-    health.report(tmp_path)
+    diagnose.saved_health(tmp_path)
   out = subprocess.run([sys.executable, str(ROOT / "bin" / "health.py"), "--workdir", str(tmp_path)],
                        capture_output=True, text=True, cwd=ROOT)
   assert out.returncode == 2

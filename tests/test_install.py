@@ -3,10 +3,10 @@
 The package is built from a copy of the checkout and installed with `pip install --no-deps
 --target <tmp>/site`; a child Python with PYTHONPATH=<tmp>/site, started in an empty folder,
 imports it from there, loads presets (a spec, an old config path, configs/experiment.py:<spec>)
-and trains the smoke preset for one Stage 2 rollout. Build isolation is kept off when the
-running interpreter can build a wheel itself (setuptools with bdist_wheel), so no network is
-needed then; otherwise pip fetches setuptools and wheel from the package index, as
-`pip install .` does.
+and trains the smoke preset for one Stage 2 rollout through the training loop (`lfa_jax.run.loop`).
+Build isolation is kept off when the running interpreter can build a wheel itself (setuptools
+with bdist_wheel), so no network is needed then; otherwise pip fetches setuptools and wheel from
+the package index, as `pip install .` does.
 """
 
 import importlib.metadata
@@ -39,13 +39,14 @@ def _builds_a_wheel_offline() -> bool:
 CHILD = textwrap.dedent("""
     import json, pathlib, sys
     import lfa_jax
-    from lfa_jax import config, presets, trainer
+    from lfa_jax import config, presets
+    from lfa_jax.run import loop
 
-    out = {"file": lfa_jax.__file__, "trainer": trainer.__file__}
-    spec = config.load_config_file("takecover,cpu,ppo_stack")
-    old = config.load_config_file("configs/takecover_ppo_stack_cpu.py")  # an old path: no such file here
+    out = {"file": lfa_jax.__file__, "loop": loop.__file__}
+    spec = presets.load_config_file("takecover,cpu,ppo_stack")
+    old = presets.load_config_file("configs/takecover_ppo_stack_cpu.py")  # an old path: no such file here
     assert spec.to_dict() == old.to_dict() == presets.get_config("takecover,ppo_stack,cpu").to_dict()
-    c = config.load_config_file("configs/experiment.py:smoke")
+    c = presets.load_config_file("configs/experiment.py:smoke")
     assert c.to_dict() == presets.get_config("smoke").to_dict()
     with c.unlocked():  # smaller still: Stage 1, one Stage 2 rollout with a representation update, an evaluation
       c.net.channels, c.net.hidden = (8, 16), 32
@@ -54,7 +55,7 @@ CHILD = textwrap.dedent("""
       c.train.rep_batch = c.train.policy_batch = c.train.minibatch = c.train.rep_every = 32
       c.eval.every, c.eval.episodes, c.eval.health_frames = 128, 1, 0
       c.log.checkpoint_every = 128
-    summary = trainer.train(config.validate(c), sys.argv[1], progress=False)
+    summary = loop.train(config.validate(c), sys.argv[1], progress=False)
     out["env_steps"] = int(summary["env_steps"])
     print("RESULT " + json.dumps(out))
 """)
@@ -84,7 +85,10 @@ def test_a_non_editable_install_trains_a_preset_outside_the_checkout(tmp_path):
                      timeout=600, cwd=elsewhere, env=env)
   assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
   out = json.loads(next(line for line in r.stdout.splitlines() if line.startswith("RESULT "))[len("RESULT "):])
-  for key in ("file", "trainer"):
+  for key in ("file", "loop"):
     assert Path(out[key]).resolve().is_relative_to(site.resolve()), out
   assert out["env_steps"] >= 128
-  assert (tmp_path / "run" / "metrics.jsonl").exists()
+  # The one workdir layout (`lfa_jax.run.layout`): the smoke preset's seed 0 logs under seed_0/.
+  from lfa_jax.run import layout
+  assert layout.metrics_path(tmp_path / "run") == tmp_path / "run" / "seed_0" / "metrics.jsonl"
+  assert layout.metrics_path(tmp_path / "run").exists()

@@ -1,4 +1,4 @@
-"""lfa_jax.layers: every impl equals flax's Conv / ConvTranspose (values, gradients, params), f32 and bf16."""
+"""lfa_jax.nets.layers: every impl equals flax's Conv / ConvTranspose (values, gradients, params), f32 and bf16."""
 
 import functools
 
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfa_jax import layers
+from lfa_jax.nets import layers
 
 FAST = [impl for impl in layers.IMPLS if impl != "flax"]
 # (batch, side, Cin, Cout): C = 1 and 3 on either side, odd channel counts, the network's 6x6 and 48x48 sides.

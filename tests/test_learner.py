@@ -1,4 +1,4 @@
-"""Tests for lfa_jax.learner: which params each step touches, learning, recompiles, the non-finite guard, acting.
+"""Tests for lfa_jax.agents.learner: which params each step touches, learning, recompiles, the non-finite guard, acting.
 
 All steps run on the small config of conftest and share the session-scoped
 `learners`, so each jitted step compiles once for the whole file.
@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfa_jax import learner as learner_lib
-from lfa_jax import losses
-from lfa_jax import networks as nets
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
 from lfa_jax import rl
 
 REP = ("encoder", "decoder", "predictor")

@@ -1,4 +1,4 @@
-"""Tests for lfa_jax.losses: references for every loss, GAE, PPO clipping, gradient flow."""
+"""Tests for lfa_jax.rl.losses: references for every loss, GAE, PPO clipping, gradient flow."""
 
 import chex
 import jax
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy import special
 
-from lfa_jax import losses
-from lfa_jax import networks as nets
+from lfa_jax.rl import losses
+from lfa_jax.nets import networks as nets
 
 LOSS_KEYS = ("beta", "recon", "pred_coef", "policy_coef", "stop_grad_target", "clip", "value_coef",
              "entropy_coef", "normalize_advantages", "q_coef")

@@ -1,4 +1,4 @@
-"""Tests for lfa_jax.networks: shapes, dtypes, parameter counts, distributions, bad input.
+"""Tests for lfa_jax.nets.networks: shapes, dtypes, parameter counts, distributions, bad input.
 
 Forward checks run on the small config from conftest (16x16 observations).
 The full 96x96 networks are only traced (`jax.eval_shape`, no compile) for
@@ -18,7 +18,7 @@ import pytest
 from scipy import special, stats
 
 from lfa_jax import config as config_lib
-from lfa_jax import networks as nets
+from lfa_jax.nets import networks as nets
 
 B = 4
 

@@ -3,7 +3,7 @@
 import pytest
 
 from lfa_jax import config as config_lib
-from lfa_jax import plan
+from lfa_jax.run import plan
 
 TIMINGS = plan.Timings(pretrain_ms=100.0, rep_ms=1000.0, ppo_ms=300.0, act_ms=2.0, act_eval_ms=1.0,
                        random_chunk_s=1.0, rollout_s=2.0, env_step_ms=0.25, random_episode_len=100.0)

@@ -1,10 +1,10 @@
-"""Tests for lfa_jax.replay: pairs never straddle an episode end."""
+"""Tests for lfa_jax.data.replay: pairs never straddle an episode end."""
 
 import chex
 import numpy as np
 import pytest
 
-from lfa_jax.replay import ReplayBuffer
+from lfa_jax.data.replay import ReplayBuffer
 
 
 def make_streams(rng, num_envs, steps, max_len, obs_shape=(3, 3, 1)):

@@ -1,4 +1,5 @@
-"""lfa_jax.stats against independent computations, and lfa_jax.report (bin/report.py) on a hand-made ablation folder."""
+"""lfa_jax.analysis.stats against independent computations, and lfa_jax.analysis.report (bin/report.py) on a
+hand-made ablation folder."""
 
 import csv
 import json
@@ -9,7 +10,8 @@ import numpy as np
 import pytest
 from scipy import special
 
-from lfa_jax import cli, report, stats
+from lfa_jax import cli
+from lfa_jax.analysis import report, stats
 
 A = np.array([950.0, 930.0, 975.0, 940.0, 960.0])
 B = np.array([780.0, 800.0, 760.0, 790.0, 770.0])

@@ -3,7 +3,7 @@
 A collapsed VAE (posterior = prior, decoder = the mean frame) trains without errors, so
 only its health figures show it. This trains the VAE and predictor from scratch on
 random-policy frames of the real simulator, at a reduced size (48x48 frames, three conv
-layers), and measures them on held-out frames of other episodes (`lfa_jax.health`).
+layers), and measures them on held-out frames of other episodes (`lfa_jax.analysis.health`).
 The default representation settings pass; the paper's Bernoulli likelihood on raw
 pixels (`OLD_SETTINGS`) collapses at this budget and fails the same bar:
 
@@ -15,8 +15,10 @@ import jax
 import numpy as np
 import pytest
 
-from lfa_jax import health, trainer
+from lfa_jax import envs
+from lfa_jax.analysis import diagnose, health
 from lfa_jax.config import default_config
+from lfa_jax.run import seeds as seeds_lib
 
 UPDATES = 150
 # What the default settings must reach after UPDATES updates on these frames.
@@ -46,11 +48,11 @@ def small_takecover_config(**overrides):
 
 def stage1_health(config, updates: int = UPDATES, train_frames: int = 2048, held_frames: int = 512) -> dict:
   """Pre-trains a fresh VAE + predictor for `updates` batches of random-policy pairs; its health figures."""
-  env_fn = trainer.make_env_fn(config)
-  seeds = [trainer.train_env_seed(config, i) for i in range(int(config.train.num_envs))]
+  env_fn = envs.make_env_fn(config)
+  seeds = [seeds_lib.train_env_seed(config, i) for i in range(int(config.train.num_envs))]
   train = health.collect_frames(env_fn, seeds, train_frames)
   held = health.collect_frames(env_fn, health.health_seeds(config.seed, config.train.num_envs), held_frames)
-  for _, state, m, _ in health.pretrain_on_frames(config, train, updates):
+  for _, state, m, _ in diagnose.pretrain_on_frames(config, train, updates):
     pass
   jax.block_until_ready(m)
   return health.measure(state.params, held, config.loss.recon, float(config.loss.recon_sigma))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from lfa_jax import toy
+from lfa_jax.envs import toy
 
 EPISODES = 400  # enough for a ~0.15 standard error on the random-policy mean
 

@@ -1,10 +1,10 @@
 """The ablation variants: which params each training stage changes, and rnn_pred's truncated BPTT.
 
-The per-variant tests drive the real `Trainer` (toy env in-process, 24x24 frames,
-small networks) through one pre-training step and one Stage 2 `_learn` (PPO, then
-the representation updates it is owed), so they check the variant switches where
-they live: the networks (nodp, rnn_pred), the replay batches (rnn_pred) and the
-trainer's schedule (fixedrep).
+The per-variant tests run the real training loop (`lfa_jax.run.loop`, toy env in-process,
+24x24 frames, small networks) through Stage 1 (one pre-training epoch) and one Stage 2
+rollout (PPO, then the representation updates it is owed), so they check the variant
+switches where they live: the networks (nodp, rnn_pred), the replay batches (rnn_pred)
+and the agent's schedule (fixedrep).
 
 The BPTT tests compare `sequence_prediction_loss` with independent computations:
 a Python loop of single LSTM steps, and separate runs on each episode segment.
@@ -19,13 +19,16 @@ import numpy as np
 import pytest
 
 from conftest import small_config
-from lfa_jax import actor as actor_lib
-from lfa_jax import learner as learner_lib
-from lfa_jax import losses
-from lfa_jax import networks as nets
-from lfa_jax import toy
-from lfa_jax import trainer as trainer_lib
-from lfa_jax.replay import ReplayBuffer
+from lfa_jax import agents
+from lfa_jax.agents import actor as actor_lib
+from lfa_jax.agents import learner as learner_lib
+from lfa_jax.agents import lfa as lfa_agent
+from lfa_jax.data.replay import ReplayBuffer
+from lfa_jax.envs import toy
+from lfa_jax.nets import networks as nets
+from lfa_jax.rl import losses
+from lfa_jax.run import layout, loop
+from lfa_jax.run import seeds as seeds_lib
 
 REP = ("encoder", "decoder", "predictor")
 POLICY = ("actor", "critic")
@@ -43,9 +46,13 @@ def variant_config(variant: str):
   c.net.lstm_hidden = LSTM_HIDDEN
   c.train.bptt = BPTT
   c.train.pretrain_steps = 64  # 16 steps per env: enough for windows of BPTT + 1 steps
+  c.train.pretrain_epochs = 1
+  c.train.total_steps = 64 + 32  # Stage 1, then one Stage 2 rollout
   c.train.rep_every = 32  # = num_envs * rollout_len
   c.train.env_workers = 0
   c.train.replay_capacity = 512
+  c.eval.episodes = 1
+  c.eval.health_frames = 0
   c.log.tensorboard = False
   return c
 
@@ -69,30 +76,43 @@ def assert_changes(before: nets.Params, after: nets.Params, trained: set) -> Non
 
 @pytest.fixture(scope="module")
 def stages():
-  """Per variant: which components changed in a pre-training step and in a Stage 2 `_learn`."""
+  """Per variant, one training loop run: which components changed in Stage 1 and in its one Stage 2 rollout."""
   import tempfile
   out = {}
   with tempfile.TemporaryDirectory() as tmp:
     for variant in ("joint", "nodp", "rnn_pred", "fixedrep"):
-      tr = trainer_lib.Trainer(variant_config(variant), f"{tmp}/{variant}", progress=False)
-      try:
-        data = tr.actor.collect_random(tr.config.train.pretrain_steps)
-        tr.replay.add(data.obs, data.actions, data.is_first)
-        batch = next(iter(tr._epoch_batches()))
-        before = snapshot(tr.state.params)
-        tr.state, pre_metrics = tr.learner.pretrain_step(tr.state, batch)
-        after_pre = snapshot(tr.state.params)
-        rollout = tr.actor.collect(tr.state.params, tr._noise(), tr._actor_key())
-        tr.replay.add(rollout.obs, rollout.actions, rollout.is_first)
-        rep_steps = int(tr.state.rep_steps)
-        learn_metrics = tr._learn(rollout)
-        out[variant] = dict(trainer=tr, batch=batch, before=before, after_pre=after_pre, rollout=rollout,
-                            pre_metrics=pre_metrics, learn_metrics=learn_metrics,
-                            stage2_rep_steps=int(tr.state.rep_steps) - rep_steps)
-      finally:
-        tr.actor.close()
-        tr.metrics.close()
-        tr.checkpointer.close()
+      wd = f"{tmp}/{variant}"
+      tr = loop.Loop(agents.make_agent, variant_config(variant), wd, progress=False)
+      seen = {"batches": [], "pre_metrics": [], "rollouts": [], "acted": []}
+      pretrain_step = tr.agent.steps.pretrain_step
+
+      def recording_pretrain(states, batch, active=None, seen=seen, step=pretrain_step):
+        seen["batches"].append(jax.tree_util.tree_map(lambda a: np.array(a[0], copy=True), batch))
+        states, m = step(states, batch, active=active)
+        seen["pre_metrics"].append(jax.device_get(m))
+        return states, m
+      tr.agent.steps.pretrain_step = recording_pretrain
+      actor = tr.agent.runs[0].actor
+      collect = actor.collect
+
+      def recording_collect(params, *args, seen=seen, collect=collect, **kwargs):
+        seen["acted"].append(snapshot(params))  # the params the rollout is acted with
+        rollout = collect(params, *args, **kwargs)
+        seen["rollouts"].append(rollout)
+        return rollout
+      actor.collect = recording_collect
+      before = snapshot(seeds_lib.index(tr.state.params, 0))
+      summary = tr.run()
+      assert summary["env_steps"] == 96 and summary["stage"] == loop.DONE
+      final = jax.device_get(seeds_lib.index(tr.state, 0))
+      assert len(seen["rollouts"]) == 1 and len(seen["batches"]) >= 1
+      learn = [r for r in layout.read_metrics(wd) if "ppo/loss" in r]
+      assert len(learn) == 1
+      learn_metrics = {k: v for k, v in learn[0].items() if k != "step"}
+      out[variant] = dict(config=tr.config, params=final.params, batch=seen["batches"][0], before=before,
+                          after_pre=seen["acted"][0], rollout=seen["rollouts"][0],
+                          pre_metrics=seen["pre_metrics"][0], learn_metrics=learn_metrics,
+                          stage2_rep_steps=int(final.rep_steps) - len(seen["batches"]))
   return out
 
 
@@ -108,25 +128,25 @@ def stages():
 def test_which_params_each_stage_trains(stages, variant, stage1, stage2):
   s = stages[variant]
   assert_changes(s["before"], s["after_pre"], stage1)
-  assert_changes(s["after_pre"], s["trainer"].state.params, stage2)
+  assert_changes(s["after_pre"], s["params"], stage2)
   assert s["stage2_rep_steps"] == (0 if variant == "fixedrep" else 1)
   assert ("pred/loss" in s["pre_metrics"]) == (variant != "nodp")
   assert ("rep/loss" in s["learn_metrics"]) == (variant != "fixedrep")
   for name, value in s["learn_metrics"].items():
-    assert np.isfinite(value), name
+    assert isinstance(value, (int, float)) and np.isfinite(value), name
 
 
 @pytest.mark.parametrize("variant", ["joint", "nodp", "rnn_pred", "fixedrep"])
 def test_policy_input_and_predictor_shapes(stages, variant):
   s = stages[variant]
-  params, rollout = s["trainer"].state.params, s["rollout"]
+  params, rollout = s["params"], s["rollout"]
   spec = params.spec
   t, n = rollout.rewards.shape
   x_dim = D if variant == "nodp" else 2 * D
   assert spec.policy_input_dim == x_dim
   chex.assert_shape(params.actor["MLP_0"]["Dense_0"]["kernel"], (x_dim, 32))
   chex.assert_shape(params.critic["Dense_0"]["kernel"], (x_dim, 32))
-  chex.assert_shape(trainer_lib._policy_x(spec, rollout.mu, rollout.zhat), (t, n, x_dim))
+  chex.assert_shape(lfa_agent.policy_x(spec, rollout.mu, rollout.zhat), (t, n, x_dim))
   chex.assert_shape([rollout.mu, rollout.zhat], (t, n, D))
   if variant == "nodp":
     assert params.predictor is None
@@ -140,7 +160,7 @@ def test_policy_input_and_predictor_shapes(stages, variant):
     chex.assert_shape(params.predictor["head"]["kernel"], (LSTM_HIDDEN, D))
     batch = s["batch"]
     assert isinstance(batch, losses.SeqRepBatch)
-    seqs = trainer_lib.num_sequences(s["trainer"].config)
+    seqs = lfa_agent.num_sequences(s["config"])
     chex.assert_shape(batch.obs, (seqs, BPTT + 1, 24, 24, 1))
     chex.assert_shape([batch.actions, batch.mask], (seqs, BPTT))
   else:
@@ -155,7 +175,7 @@ def test_rnn_pred_acting_matches_the_sequence_model(stages):
   gives, at step j, the estimate of mu_{j+1} from (mu_<=j, a_<=j) of the same episode.
   """
   s = stages["rnn_pred"]
-  acted, r = s["after_pre"], s["rollout"]  # the rollout was acted with the params before `_learn`
+  acted, r = s["after_pre"], s["rollout"]  # the rollout was acted with the params Stage 1 left
   assert r.is_first[0].all()
   to_bt = lambda a: np.swapaxes(a, 0, 1)
   preds = np.asarray(nets.predict_sequence(acted, to_bt(r.mu), to_bt(r.actions), to_bt(r.is_first)))
@@ -348,9 +368,9 @@ def test_rnn_pred_schedule_checks():
   c = variant_config("rnn_pred")
   c.train.pretrain_steps = 4 * BPTT  # 4 steps per env, fewer than BPTT + 1
   with pytest.raises(ValueError, match="bptt"):
-    trainer_lib._check_schedule(c)
-  trainer_lib._check_schedule(variant_config("rnn_pred"))
-  assert trainer_lib.num_sequences(variant_config("rnn_pred")) == max(1, 8 // BPTT)
+    lfa_agent.check_schedule(c)
+  lfa_agent.check_schedule(variant_config("rnn_pred"))
+  assert lfa_agent.num_sequences(variant_config("rnn_pred")) == max(1, 8 // BPTT)
   buf = ReplayBuffer(16)
   buf.add(np.zeros((3, 2, 2, 2, 1), np.uint8), np.zeros((3, 2), np.int32), np.zeros((3, 2), bool))
   with pytest.raises(ValueError, match="stored steps"):

@@ -188,6 +188,8 @@ class Agent:
   algo = ALGO
 
   def __init__(self, config, seeds: Sequence[int], seed_exec: str):
+    if config.get("algo", ALGO) != ALGO:
+      raise ValueError(f"the {ALGO} agent trains algo {ALGO!r}, the config says {config.algo!r}")
     check_schedule(config)
     self.config = config
     self.configs = [seeds_lib.seed_config(config, s) for s in seeds]

@@ -333,13 +333,13 @@ def update_step(state: SACState, batch: framestack.Transitions, config) -> tuple
   return new_state, metrics
 
 
-def make_update(config, seed_axis: str | None = None):
-  """Jitted `update(state, batch: Transitions) -> (state, metrics)`, the state donated.
+def make_update(config):
+  """Jitted `update(state, batch: Transitions) -> (state, metrics)` of one seed, the state donated.
 
-  seed_axis 'vmap' or 'map' (`lax.map`): states, batches and metrics carry a leading seed axis.
+  Over a seed axis: `lfa_jax.run.seeds.over_seeds(update_step, n, seed_exec)`, as the agent does.
   """
   cfg = rl.freeze_config(config)
-  return jax.jit(stack.over_seeds(lambda s, b: update_step(s, b, cfg), seed_axis), donate_argnums=0)
+  return jax.jit(lambda s, b: update_step(s, b, cfg), donate_argnums=0)
 
 
 # ----------------------------------------------------------------------------- acting

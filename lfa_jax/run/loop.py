@@ -210,6 +210,9 @@ class Loop:
     self.agent.load_state_dict(host.pop("agent"))
     host["seed_exec"] = self.seed_exec  # may change on resume: same numerics
     self.host.update(host)
+    last = self._stages[-1]
+    if self.host["stage"] == DONE and not last.done(self.env_steps):  # resumed with a larger budget
+      self.host["stage"] = last.name
     if replay is not None:
       self.agent.load_replay_state([replay[f"seed_{s}"] for s in self.seeds])
     log.info("resumed %s from checkpoint %d at env step %d (stage %s)", self.workdir, step, self.env_steps,

@@ -1,4 +1,5 @@
-"""Seeds as a leading axis: seed s inside a multi-seed run equals seed s run alone, for each seed_exec."""
+"""Seeds as a leading axis (`lfa_jax.run.seeds`): seed s of a multi-seed run of the training loop equals
+a run of seed s alone, for each seed_exec; the workdir layout of several seeds; resuming them."""
 
 import json
 
@@ -7,9 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfa_jax import checkpoint as ckpt_lib
-from lfa_jax import metrics, multiseed, trainer
-from lfa_jax.config import load_config_file
+from lfa_jax import agents
+from lfa_jax import config as config_lib
+from lfa_jax.agents import lfa as lfa_agent
+from lfa_jax.presets import load_config_file
+from lfa_jax.run import checkpoint as ckpt_lib
+from lfa_jax.run import evaluation, export
+from lfa_jax.run import layout, loop
+from lfa_jax.run import seeds as seeds_lib
 
 SEEDS = (0, 42)
 ALONE = 1  # compare the second seed, so an indexing slip cannot pass as seed 0
@@ -58,24 +64,30 @@ def _close(a, b, what):
     np.testing.assert_allclose(a, b, rtol=RTOL, atol=ATOL, err_msg=what)
 
 
+def _loop(config, workdir, seeds=None, seed_exec=None) -> loop.Loop:
+  return loop.Loop(agents.make_agent, config, str(workdir), seeds, progress=False, seed_exec=seed_exec)
+
+
 @pytest.fixture(scope="module")
 def alone(tmp_path_factory):
-  """Seed 42 trained by the single-seed trainer: its final state, rollouts and metrics."""
+  """Seed 42 trained alone (S = 1, the single-seed jit): its final state, rollouts and metrics."""
   wd = tmp_path_factory.mktemp("alone")
-  tr = trainer.Trainer(_tiny(), str(wd), progress=False)
+  tr = _loop(_tiny(), wd, seed_exec="loop")
+  assert tr.seeds == [SEEDS[ALONE]]
   rollouts = []
-  _record(tr.actor, rollouts)
+  _record(tr.agent.runs[0].actor, rollouts)
   tr.run()
-  return {"state": jax.device_get(tr.state), "rollouts": rollouts, "metrics": metrics.read_metrics(wd)}
+  return {"state": jax.device_get(seeds_lib.index(tr.state, 0)), "rollouts": rollouts,
+          "metrics": layout.read_metrics(wd)}
 
 
-@pytest.mark.parametrize("seed_exec", multiseed.SEED_EXECS)
+@pytest.mark.parametrize("seed_exec", seeds_lib.SEED_EXECS)
 def test_seed_inside_a_multiseed_run_equals_it_alone(alone, tmp_path, seed_exec):
   wd = tmp_path / "multi"
-  tr = multiseed.MultiSeedTrainer(_tiny(seed=SEEDS[0]), SEEDS, str(wd), progress=False, seed_exec=seed_exec)
-  assert tr.learner.seed_exec == seed_exec
+  tr = _loop(_tiny(seed=SEEDS[0]), wd, SEEDS, seed_exec=seed_exec)
+  assert tr.seed_exec == seed_exec and tr.agent.steps.seed_exec == seed_exec
   rollouts = []
-  _record(tr.runs[ALONE].actor, rollouts)
+  _record(tr.agent.runs[ALONE].actor, rollouts)
   summary = tr.run()
   assert summary["env_steps"] == 1536 and summary["seeds"] == list(SEEDS)
 
@@ -84,7 +96,7 @@ def test_seed_inside_a_multiseed_run_equals_it_alone(alone, tmp_path, seed_exec)
     for field in ("obs", "actions", "rewards", "is_first", "logp", "values", "mu", "zhat", "last_value"):
       _close(getattr(got, field), getattr(want, field), f"rollout {k} {field}")
 
-  state = jax.device_get(multiseed.index(tr.states, ALONE))
+  state = jax.device_get(seeds_lib.index(tr.state, ALONE))
   flat_got = jax.tree_util.tree_leaves_with_path(state)
   flat_want = dict(jax.tree_util.tree_leaves_with_path(alone["state"]))
   assert len(flat_got) == len(flat_want)
@@ -92,7 +104,7 @@ def test_seed_inside_a_multiseed_run_equals_it_alone(alone, tmp_path, seed_exec)
     _close(leaf, flat_want[path], jax.tree_util.keystr(path))
   assert int(state.rep_steps) == 7 + 4 and int(state.ppo_steps) == 2  # 7 pre-training batches, 4 joint updates
 
-  got = _untimed(metrics.read_metrics(wd / f"seed_{SEEDS[ALONE]}"))
+  got = _untimed(layout.read_metrics(wd, seed=SEEDS[ALONE]))
   want = _untimed(alone["metrics"])
   assert [sorted(r) for r in got] == [sorted(r) for r in want]
   for r, w in zip(got, want):
@@ -100,7 +112,7 @@ def test_seed_inside_a_multiseed_run_equals_it_alone(alone, tmp_path, seed_exec)
       _close(r[key], w[key], f"metric {key} at step {w['step']}")
 
   # Seed 0 is a different run, not a copy of seed 42.
-  enc = jax.tree_util.tree_leaves(jax.device_get(tr.states.params.encoder))
+  enc = jax.tree_util.tree_leaves(jax.device_get(tr.state.params.encoder))
   assert not all(np.array_equal(a[0], a[1]) for a in enc)
   if seed_exec == "loop":
     _check_workdir(wd, state)
@@ -108,45 +120,59 @@ def test_seed_inside_a_multiseed_run_equals_it_alone(alone, tmp_path, seed_exec)
 
 def _check_workdir(wd, state):
   """Checkpoints hold every seed; seed i loads alone; resuming with other seeds is refused."""
-  assert json.loads((wd / multiseed.SEEDS_FILE).read_text())["seeds"] == list(SEEDS)
-  summary = json.loads((wd / multiseed.SUMMARY_FILE).read_text())
+  assert json.loads((wd / layout.SEEDS_FILE).read_text())["seeds"] == list(SEEDS)
+  assert layout.read_seeds(wd) == list(SEEDS)
+  summary = json.loads((wd / layout.SUMMARY_FILE).read_text())
   assert summary["env_steps"] == 1536 and summary["wall_s"] > 0
   assert set(summary["last_eval"]) == {str(s) for s in SEEDS}
+  for s in SEEDS:  # each seed's own config and log
+    assert json.loads((layout.seed_dir(wd, s) / "config.json").read_text())["seed"] == s
+    assert layout.metrics_path(wd, s).exists()
+  assert not list(wd.glob("seed_*/checkpoints"))  # one stacked checkpoint at the top
   checkpointer = ckpt_lib.Checkpointer(wd, create=False)
   latest = checkpointer.latest_step()
   checkpointer.close()
-  agent = multiseed.load_seed_agent(wd, ALONE, step=latest)  # the final state (the best may be earlier)
-  assert agent.config.seed == SEEDS[ALONE]
-  for a, b in zip(jax.tree_util.tree_leaves(agent.params), jax.tree_util.tree_leaves(state.params)):
+  config, params, source = layout.load_params(wd, ALONE, step=latest)  # the final state (the best may be earlier)
+  assert config.seed == SEEDS[ALONE] and f"seed {SEEDS[ALONE]}" in source
+  for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(state.params), strict=True):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  assert agent.eval_seeds(2, "select") == trainer.eval_env_seeds(_tiny())
+  agent = export.load_agent(wd, step=latest, seed_index=ALONE)
+  assert agent.config.seed == SEEDS[ALONE]
+  for a, b in zip(jax.tree_util.tree_leaves(agent.params), jax.tree_util.tree_leaves(state.params), strict=True):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert agent.eval_seeds(2, "select") == evaluation.env_seeds(_tiny(), "select")
   with pytest.raises(ckpt_lib.CheckpointError, match="out of range"):
-    multiseed.load_seed_agent(wd, 2)
+    layout.load_params(wd, 2)
   with pytest.raises(ckpt_lib.CheckpointError, match="holds seeds"):
-    multiseed.MultiSeedTrainer(_tiny(seed=0), (0, 7), str(wd), progress=False)
+    _loop(_tiny(seed=0), wd, (0, 7))
   # Resuming a finished run restores every seed and trains no further.
-  again = multiseed.MultiSeedTrainer(_tiny(seed=0), SEEDS, str(wd), progress=False)
-  assert again.env_steps == 1536 and again.resumed_from is not None
-  restored = jax.device_get(multiseed.index(again.states, ALONE))
+  again = _loop(_tiny(seed=0), wd, SEEDS)
+  assert again.env_steps == 1536 and again.resumed_from is not None and again.host["stage"] == loop.DONE
+  restored = jax.device_get(seeds_lib.index(again.state, ALONE))
   for a, b in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(state)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  assert again.runs[ALONE].replay.num_valid_pairs > 0
-  again.run()
+  assert again.agent.runs[ALONE].replay.num_valid_pairs > 0
+  assert again.run()["env_steps"] == 1536
 
 
-@pytest.mark.parametrize("seed_exec", multiseed.SEED_EXECS)
+@pytest.mark.parametrize("seed_exec", seeds_lib.SEED_EXECS)
 def test_inactive_seed_keeps_its_state(seed_exec, small_params, batches, action_specs):
   from conftest import small_config
-  from lfa_jax import learner as learner_lib
+  from lfa_jax.agents import learner as learner_lib
+  from lfa_jax import rl
   cfg = small_config(q_head=True)
   spec = action_specs["discrete"]
-  states = multiseed.stack([
+  states = seeds_lib.stack([
       learner_lib.init_state(jax.random.PRNGKey(s), jax.tree_util.tree_map(jnp.array, small_params["discrete"]), cfg)
       for s in (1, 2)])
   before = jax.device_get(states)
-  ml = multiseed.MultiLearner(cfg, 2, seed_exec)
-  batch = multiseed.np_stack([batches.rep(spec), batches.rep(spec)])
-  states, m = ml.pretrain_step(states, batch, np.array([True, False]))
+  frozen = rl.freeze_config(cfg)
+  steps = seeds_lib.SeedSteps(2, seed_exec, pretrain_step=lambda s, b: learner_lib.rep_step(s, b, None, frozen))
+  assert steps.seed_exec == seed_exec
+  batch = seeds_lib.np_stack([batches.rep(spec), batches.rep(spec)])
+  with pytest.raises(ValueError, match="active must be bool"):
+    steps.active(np.array([True, False, True]))
+  states, m = steps.pretrain_step(states, batch, active=np.array([True, False]))
   after = jax.device_get(states)
   assert int(after.rep_steps[0]) == 1 and int(after.rep_steps[1]) == 0
   for a, b in zip(jax.tree_util.tree_leaves(after), jax.tree_util.tree_leaves(before)):
@@ -158,20 +184,29 @@ def test_inactive_seed_keeps_its_state(seed_exec, small_params, batches, action_
 
 def test_bad_seeds_and_variants_are_errors(tmp_path):
   with pytest.raises(ValueError, match="duplicate seed"):
-    multiseed.check_seeds([0, 42, 0])
+    seeds_lib.check_seeds([0, 42, 0])
   with pytest.raises(ValueError, match="not an integer"):
-    multiseed.check_seeds(["x"])
+    seeds_lib.check_seeds(["x"])
   with pytest.raises(ValueError, match="at least one seed"):
-    multiseed.check_seeds([])
+    seeds_lib.check_seeds([])
+  assert seeds_lib.check_seeds(["0", " 42", 7]) == [0, 42, 7]
+  bad = _tiny()
+  bad.variant = "jiont"
   with pytest.raises(ValueError, match="unknown variant"):
-    multiseed.check_variant("jiont")
+    config_lib.validate(bad)
+  with pytest.raises(ValueError, match="unknown variant"):
+    loop.train(bad, str(tmp_path / "variant"), seeds=SEEDS, progress=False)
+  assert not (tmp_path / "variant").exists()
   with pytest.raises(ValueError, match="seed_exec"):
-    multiseed.resolve_seed_exec("pmap")
-  assert multiseed.resolve_seed_exec("auto", "cpu") == "loop"
-  assert multiseed.resolve_seed_exec("auto", "gpu") == "vmap"
+    seeds_lib.resolve_seed_exec("pmap")
+  assert seeds_lib.resolve_seed_exec("auto", "cpu") == "loop"
+  assert seeds_lib.resolve_seed_exec("auto", "gpu") == "vmap"
   with pytest.raises(ValueError, match="duplicate seed"):
-    multiseed.MultiSeedTrainer(_tiny(), (42, 42), str(tmp_path / "dup"), progress=False)
+    loop.train(_tiny(), str(tmp_path / "dup"), seeds=(42, 42), progress=False)
   assert not (tmp_path / "dup").exists()  # refused before anything is written
+  with pytest.raises(ValueError, match="seed_exec"):
+    loop.train(_tiny(), str(tmp_path / "exec"), seeds=SEEDS, progress=False, seed_exec="pmap")
+  assert not (tmp_path / "exec").exists()
 
 
 @pytest.mark.slow
@@ -183,17 +218,17 @@ def test_rnn_pred_seed_inside_a_multiseed_run_equals_it_alone(tmp_path):
     c.net.lstm_hidden = 16
     c.train.bptt = 8
     return c
-  single = trainer.Trainer(cfg(SEEDS[ALONE]), str(tmp_path / "alone"), progress=False)
+  single = _loop(cfg(SEEDS[ALONE]), tmp_path / "alone", seed_exec="loop")
   single.run()
-  multi = multiseed.MultiSeedTrainer(cfg(SEEDS[0]), SEEDS, str(tmp_path / "multi"), progress=False, seed_exec="vmap")
+  multi = _loop(cfg(SEEDS[0]), tmp_path / "multi", SEEDS, seed_exec="vmap")
   multi.run()
-  got = jax.device_get(multiseed.index(multi.states, ALONE))
-  want = jax.device_get(single.state)
+  got = jax.device_get(seeds_lib.index(multi.state, ALONE))
+  want = jax.device_get(seeds_lib.index(single.state, 0))
   for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(want)):
     _close(a, b, jax.tree_util.keystr(path))
   assert int(got.rep_steps) > 0
-  got_m = _untimed(metrics.read_metrics(tmp_path / "multi" / f"seed_{SEEDS[ALONE]}"))
-  want_m = _untimed(metrics.read_metrics(tmp_path / "alone"))
+  got_m = _untimed(layout.read_metrics(tmp_path / "multi", seed=SEEDS[ALONE]))
+  want_m = _untimed(layout.read_metrics(tmp_path / "alone"))
   assert [sorted(r) for r in got_m] == [sorted(r) for r in want_m]
 
 
@@ -205,6 +240,16 @@ class _NoBar:
     pass
 
 
+def _run_stages(tr: loop.Loop, names) -> None:
+  """Runs the loop's stages named `names` from the one it is at, as `Loop.run` does, without closing it."""
+  stop = loop.StopFlag()
+  for stage in tr._stages:  # pylint: disable=protected-access
+    if stage.name not in names or tr.host["stage"] != stage.name:
+      continue
+    if not tr._run_stage(stage, stop, _NoBar()):  # pylint: disable=protected-access
+      break
+
+
 def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
   """A crash in the lockstep pre-training (no stop checkpoint, as kill -9) resumes from the last
   log.pretrain_checkpoint_every checkpoint; every seed ends Stage 1 as in an uninterrupted run."""
@@ -213,25 +258,24 @@ def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
   c.log.pretrain_checkpoint_every = 4
 
   def stage1(wd, crash_after=None):
-    tr = multiseed.MultiSeedTrainer(c, SEEDS, str(wd), progress=False, seed_exec="loop")
+    tr = _loop(c, wd, SEEDS, seed_exec="loop")
     if crash_after is not None:
-      step, calls = tr.learner.pretrain_step, [0]
+      step, calls = tr.agent.steps.pretrain_step, [0]
 
-      def crashing(*args):
+      def crashing(*args, **kwargs):
         calls[0] += 1
         if calls[0] > crash_after:
           raise RuntimeError("simulated crash")
-        return step(*args)
-      tr.learner.pretrain_step = crashing
+        return step(*args, **kwargs)
+      tr.agent.steps.pretrain_step = crashing
     try:
-      tr._stage1(trainer._StopFlag(), _NoBar())
-      return tr.host, jax.device_get(tr.states)
+      _run_stages(tr, (lfa_agent.STAGE_COLLECT, lfa_agent.STAGE_PRETRAIN))
+      return dict(tr.host, **tr.agent.host), jax.device_get(tr.state)
     finally:
-      tr._close_runs()
-      tr.checkpointer.close()
+      tr._close()  # pylint: disable=protected-access
 
   host, ref = stage1(tmp_path / "ref")
-  assert host["stage"] == "joint" and host["pretrain_updates"] > 6
+  assert host["stage"] == lfa_agent.STAGE_JOINT and host["pretrain_updates"] > 6
   with pytest.raises(RuntimeError, match="simulated crash"):
     stage1(tmp_path / "run", crash_after=6)  # in epoch 1, after the checkpoint at update 4
   host2, got = stage1(tmp_path / "run")
@@ -239,6 +283,6 @@ def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
   for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   for s in SEEDS:
-    want = _untimed(metrics.read_metrics(tmp_path / "ref" / f"seed_{s}"))
-    assert _untimed(metrics.read_metrics(tmp_path / "run" / f"seed_{s}")) == want
+    want = _untimed(layout.read_metrics(tmp_path / "ref", seed=s))
+    assert _untimed(layout.read_metrics(tmp_path / "run", seed=s)) == want
     assert [r["pretrain/epoch"] for r in want if "pretrain/epoch" in r] == [1, 2]

@@ -1,4 +1,5 @@
-"""End to end: the smoke config learns the toy task; runs resume after kill -9; bad workdirs are refused."""
+"""The training loop end to end (`lfa_jax.run.loop`, LFA): the smoke config learns the toy task; runs resume
+after kill -9; bad workdirs are refused; older-layout workdirs still evaluate but do not resume."""
 
 import json
 import os
@@ -13,9 +14,14 @@ import jax
 import numpy as np
 import pytest
 
-from lfa_jax import checkpoint as ckpt_lib
-from lfa_jax import export, metrics, toy, trainer
-from lfa_jax.config import load_config_file
+from lfa_jax import agents
+from lfa_jax.agents import lfa as lfa_agent
+from lfa_jax.envs import toy
+from lfa_jax.presets import load_config_file
+from lfa_jax.run import checkpoint as ckpt_lib
+from lfa_jax.run import export, metrics
+from lfa_jax.run import layout, loop
+from lfa_jax.run import seeds as seeds_lib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,7 +43,12 @@ def _tiny(**overrides):
 
 
 def _train_returns(workdir):
-  return [r["train/episode_return"] for r in metrics.read_metrics(workdir) if "train/episode_return" in r]
+  return [r["train/episode_return"] for r in layout.read_metrics(workdir) if "train/episode_return" in r]
+
+
+def _loop(config, workdir, **kwargs) -> loop.Loop:
+  """The training loop of `config` in `workdir`, started (restored) but not run."""
+  return loop.Loop(agents.make_agent, config, str(workdir), progress=False, **kwargs)
 
 
 @pytest.mark.slow
@@ -49,24 +60,31 @@ def test_smoke_config_learns_the_toy_task(tmp_path, compute_dtype):
   """
   c = load_config_file("smoke")
   c.net.compute_dtype = compute_dtype
-  summary = trainer.train(c, str(tmp_path / "joint"), progress=False)
+  summary = loop.train(c, str(tmp_path / "joint"), progress=False)
+  best, last = summary["best_eval"][str(c.seed)], summary["last_eval"][str(c.seed)]
   late = np.mean(_train_returns(tmp_path / "joint")[-12:])
   random_return = toy.random_return()
-  print(f"joint: best eval {summary['best_eval']:.2f}, last eval {summary['last_eval']:.2f}, "
-        f"late train return {late:.2f}, random {random_return}")
+  print(f"joint: best eval {best:.2f}, last eval {last:.2f}, late train return {late:.2f}, random {random_return}")
   assert summary["env_steps"] == c.train.total_steps
-  assert summary["best_eval"] > random_return + 5.0
+  assert best > random_return + 5.0
   assert late > random_return + 4.0
 
 
 def test_run_writes_logs_checkpoints_and_refuses_another_config(tmp_path):
   wd = tmp_path / "run"
   c = _tiny()
-  summary = trainer.train(c, str(wd), progress=False)
-  assert summary["env_steps"] == 3072 and summary["stage"] == "joint"
+  summary = loop.train(c, str(wd), progress=False)
+  assert summary["env_steps"] == 3072 and summary["stage"] == loop.DONE and not summary["stopped"]
+  assert summary["seeds"] == [c.seed]
   saved = json.loads((wd / "config.json").read_text())
   assert saved["env_name"] == "toy" and saved["train"]["total_steps"] == 3072
-  recs = metrics.read_metrics(wd)
+  # The one layout, a single seed being S = 1: seeds.json, seed_<s>/ with its config and log, summary.json.
+  assert layout.read_seeds(wd) == [c.seed]
+  assert json.loads((wd / f"seed_{c.seed}" / "config.json").read_text())["seed"] == c.seed
+  assert layout.metrics_path(wd) == wd / f"seed_{c.seed}" / metrics.METRICS_FILE
+  assert not (wd / metrics.METRICS_FILE).exists()
+  assert layout.read_summary(wd)["env_steps"] == 3072
+  recs = layout.read_metrics(wd)
   assert any("eval/return_mean" in r for r in recs)
   assert any("pretrain/epoch" in r for r in recs)
   assert any("ppo/loss" in r and "rep/loss" in r for r in recs)
@@ -82,7 +100,7 @@ def test_run_writes_logs_checkpoints_and_refuses_another_config(tmp_path):
   before = sorted(p.name for p in (wd / "checkpoints").iterdir())
   other = _tiny(**{"loss.beta": 1.0})
   with pytest.raises(ckpt_lib.CheckpointError, match="loss.beta"):
-    trainer.train(other, str(wd), progress=False)
+    loop.train(other, str(wd), progress=False)
   assert sorted(p.name for p in (wd / "checkpoints").iterdir()) == before
 
 
@@ -90,7 +108,7 @@ def test_run_writes_logs_checkpoints_and_refuses_another_config(tmp_path):
 def finished_run(tmp_path_factory):
   """A finished `_tiny()` run (Stage 1 and 2, evaluations, several checkpoints); copy it before changing it."""
   wd = tmp_path_factory.mktemp("finished") / "run"
-  trainer.train(_tiny(), str(wd), progress=False)
+  loop.train(_tiny(), str(wd), progress=False)
   return wd
 
 
@@ -108,10 +126,9 @@ def _steps(wd) -> list:
     ckpt.close()
 
 
-def _close(t) -> None:
-  t.actor.close()
-  t.metrics.close()
-  t.checkpointer.close()
+def _close(t: loop.Loop) -> None:
+  """Closes a loop that was started but not run (its envs, logs and checkpointer)."""
+  t._close()  # pylint: disable=protected-access
 
 
 def _evaluate_cli(*args):
@@ -140,7 +157,7 @@ def test_a_garbled_latest_checkpoint_is_refused_by_evaluation_and_skipped_by_a_r
   assert f"checkpoint {latest}" in line and "corrupt" in line
   c = _tiny(**{"train.total_steps": 4096})  # resume to go further
   with caplog.at_level("WARNING"):
-    t = trainer.Trainer(c, str(wd), progress=False)
+    t = _loop(c, wd)
   try:
     previous = max(s for s in steps if s != latest)
     assert t.resumed_from == previous
@@ -150,6 +167,18 @@ def test_a_garbled_latest_checkpoint_is_refused_by_evaluation_and_skipped_by_a_r
     assert np.all([np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(t.state.params)])
   finally:
     _close(t)
+
+
+def test_a_finished_run_resumed_with_a_larger_budget_trains_on(finished_run, tmp_path):
+  """train.total_steps may change on resume: a finished run given more steps continues Stage 2 to the new end."""
+  wd = _copy(finished_run, tmp_path)
+  before = layout.read_metrics(wd)
+  summary = loop.train(_tiny(**{"train.total_steps": 4096}), str(wd), progress=False)
+  assert summary["env_steps"] == 4096 and summary["stage"] == loop.DONE
+  recs = layout.read_metrics(wd)
+  assert recs[:len(before)] == before
+  assert [r["step"] for r in recs if "ppo/loss" in r] == list(range(1024 + 512, 4097, 512))
+  assert [r["step"] for r in recs if "eval/return_mean" in r] == [2048, 3072, 4096]
 
 
 def test_a_garbled_best_checkpoint_is_refused_naming_its_step(finished_run, tmp_path):
@@ -175,13 +204,15 @@ def test_evaluate_refuses_bad_arguments_and_a_corrupt_metrics_file_in_one_line(f
 def test_a_failed_first_start_leaves_the_workdir_untouched(tmp_path):
   wd = tmp_path / "run"
   with pytest.raises(ValueError, match="unknown environment"):
-    trainer.Trainer(_with(env_name="no_such_env"), str(wd), progress=False)
+    loop.train(_with(env_name="no_such_env"), str(wd), progress=False)
+  with pytest.raises(ValueError, match="unknown environment"):
+    loop.train(_with(env_name="no_such_env"), str(wd), seeds=[0, 42], progress=False)
   with pytest.raises(ValueError, match="env.image_size must be divisible"):
-    trainer.Trainer(_tiny(**{"env.image_size": 36}), str(wd), progress=False)
+    loop.train(_tiny(**{"env.image_size": 36}), str(wd), progress=False)
   assert not wd.exists() or not any(wd.iterdir())
   # A config.json left by an older version's failed start, with no checkpoint beside it, binds nothing.
   ckpt_lib.write_config(wd, _tiny(**{"loss.beta": 3.0}))
-  t = trainer.Trainer(_tiny(), str(wd), progress=False)
+  t = _loop(_tiny(), wd)
   try:
     assert t.resumed_from is None
   finally:
@@ -214,51 +245,66 @@ def test_an_unwritable_checkpoints_folder_is_reported_at_start(tmp_path):
   (wd / "checkpoints").symlink_to(_read_only_dir(tmp_path), target_is_directory=True)
   tick = time.perf_counter()
   with pytest.raises(ckpt_lib.CheckpointError, match=r"checkpoints is not writable"):
-    trainer.Trainer(_tiny(), str(wd), progress=False)
+    loop.train(_tiny(), str(wd), progress=False)
   assert time.perf_counter() - tick < 120
-  assert not (wd / "config.json").exists() and not (wd / metrics.METRICS_FILE).exists()
+  assert not (wd / "config.json").exists() and not (wd / layout.SEEDS_FILE).exists()
+  assert not (wd / metrics.METRICS_FILE).exists() and not list(wd.glob("seed_*"))
 
 
-def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path, monkeypatch):
+def _run_stages(t: loop.Loop, names, stop=None) -> None:
+  """Runs the loop's stages named `names` from the one it is at, as `Loop.run` does, without closing it."""
+  stop = loop.StopFlag() if stop is None else stop
+  for stage in t._stages:  # pylint: disable=protected-access
+    if stage.name not in names or t.host["stage"] != stage.name:
+      continue
+    if not t._run_stage(stage, stop, _NoBar()):  # pylint: disable=protected-access
+      break
+
+
+STAGE1 = (lfa_agent.STAGE_COLLECT, lfa_agent.STAGE_PRETRAIN)
+
+
+def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
   """A crash during pre-training (no stop checkpoint, as kill -9) loses at most log.pretrain_checkpoint_every
   updates; the resumed Stage 1 ends with the params and log of an uninterrupted one."""
   c = _tiny(**{"train.pretrain_epochs": 2, "log.pretrain_checkpoint_every": 4})
 
   def stage1(wd, crash_after=None):
-    t = trainer.Trainer(c, str(wd), progress=False)
+    t = _loop(c, wd)
     calls = [0]
     if crash_after is not None:
-      step = t.learner.pretrain_step
+      step = t.agent.steps.pretrain_step
 
-      def crashing(state, batch):
+      def crashing(states, batch, active=None):
         calls[0] += 1
         if calls[0] > crash_after:
           raise RuntimeError("simulated crash")
-        return step(state, batch)
-      t.learner.pretrain_step = crashing
+        return step(states, batch, active=active)
+      t.agent.steps.pretrain_step = crashing
     try:
-      t._stage1(trainer._StopFlag(), _NoBar())
+      _run_stages(t, STAGE1)
       return t, jax.device_get(t.state.params)
     finally:
       _close(t)
 
   t_ref, ref = stage1(tmp_path / "ref")
-  updates = t_ref.host["pretrain_updates"]
-  assert updates > 10 and t_ref.host["stage"] == "joint"
+  updates = t_ref.agent.host["pretrain_updates"]
+  assert updates > 10 and t_ref.host["stage"] == lfa_agent.STAGE_JOINT
   with pytest.raises(RuntimeError, match="simulated crash"):
     stage1(tmp_path / "run", crash_after=10)  # mid-epoch 1, after the checkpoint at update 8
-  t = trainer.Trainer(c, str(tmp_path / "run"), progress=False)
+  t = _loop(c, tmp_path / "run")
   try:
-    assert t.host["stage"] == "pretrain" and t.host["pretrain_updates"] == 8 and t.host["pretrain_batch"] > 0
+    assert t.host["stage"] == lfa_agent.STAGE_PRETRAIN and t.agent.host["pretrain_updates"] == 8
+    assert t.agent.host["pretrain_batch"] > 0
   finally:
     _close(t)
   t2, got = stage1(tmp_path / "run")
-  assert t2.host["pretrain_updates"] == updates
+  assert t2.agent.host["pretrain_updates"] == updates
   for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   strip = lambda rs: [{k: v for k, v in r.items() if not k.endswith("_s")} for r in rs]
-  assert strip(metrics.read_metrics(tmp_path / "run")) == strip(metrics.read_metrics(tmp_path / "ref"))
-  assert [r["pretrain/epoch"] for r in metrics.read_metrics(tmp_path / "run") if "pretrain/epoch" in r] == [1, 2]
+  assert strip(layout.read_metrics(tmp_path / "run")) == strip(layout.read_metrics(tmp_path / "ref"))
+  assert [r["pretrain/epoch"] for r in layout.read_metrics(tmp_path / "run") if "pretrain/epoch" in r] == [1, 2]
 
 
 class _NoBar:
@@ -303,6 +349,7 @@ def _record_id(r) -> tuple:
 
 
 def _latest_host(wd) -> dict:
+  """The host counters of the newest checkpoint: the loop's, with the agent's under "agent"."""
   steps = [int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()]
   return json.loads((wd / "checkpoints" / str(max(steps)) / "host" / "metadata").read_text())
 
@@ -321,20 +368,21 @@ def test_kill_9_then_resume(tmp_path):
   env = dict(os.environ, PYTHONUNBUFFERED="1")
 
   def mid_pretraining():
-    recs = metrics.read_metrics(wd)
+    recs = layout.read_metrics(wd)
     return any("pretrain/epoch" in r and r["pretrain/epoch"] >= 2 for r in recs)
   _kill_when(cmd, env, mid_pretraining)
   host = _latest_host(wd)
-  assert host["stage"] == "pretrain" and host["pretrain_updates"] > 0, "not killed during pre-training"
-  assert not any("ppo/loss" in r for r in metrics.read_metrics(wd))
+  assert host["stage"] == lfa_agent.STAGE_PRETRAIN and host["agent"]["shared"]["pretrain_updates"] > 0, \
+      "not killed during pre-training"
+  assert not any("ppo/loss" in r for r in layout.read_metrics(wd))
 
   def joint_checkpoint():
-    return any("ppo/loss" in r and r["step"] >= 2560 for r in metrics.read_metrics(wd))
+    return any("ppo/loss" in r and r["step"] >= 2560 for r in layout.read_metrics(wd))
   _kill_when(cmd, env, joint_checkpoint)
-  assert max(r["step"] for r in metrics.read_metrics(wd)) < 4096
+  assert max(r["step"] for r in layout.read_metrics(wd)) < 4096
   done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-2000:]
-  recs = metrics.read_metrics(wd)
+  recs = layout.read_metrics(wd)
   ids = [_record_id(r) for r in recs]
   dupes = sorted({i for i in ids if ids.count(i) > 1})
   assert not dupes, f"records duplicated by the resumes: {dupes[:5]}"
@@ -354,7 +402,7 @@ def test_sigterm_saves_and_exits_cleanly(tmp_path):
          "--config.train.pretrain_epochs=1", "--config.log.checkpoint_every=100000"]
   proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
   try:
-    assert _wait_for(lambda: any("ppo/loss" in r for r in metrics.read_metrics(wd)), 300)
+    assert _wait_for(lambda: any("ppo/loss" in r for r in layout.read_metrics(wd)), 300)
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
   finally:
@@ -362,18 +410,19 @@ def test_sigterm_saves_and_exits_cleanly(tmp_path):
       proc.kill()
   assert proc.returncode == 0
   assert "'stopped': True" in out
-  last = max(r["step"] for r in metrics.read_metrics(wd))
+  last = max(r["step"] for r in layout.read_metrics(wd))
   ckpt = ckpt_lib.Checkpointer(wd, create=False)
-  _, host, _ = ckpt.restore(_fresh_state(wd), with_replay=False)
+  try:
+    _, host, _ = ckpt.restore(_fresh_state(wd), with_replay=False)
+  finally:
+    ckpt.close()
   assert host["env_steps"] == last
 
 
 def _fresh_state(wd):
+  """A fresh train state of the workdir's seeds, stacked on the seed axis as its checkpoints are."""
   config = ckpt_lib.load_config(wd)
-  env = trainer.make_env_fn(config)(0)
-  state = trainer.build(config, env.action_space)
-  env.close()
-  return state
+  return seeds_lib.stack([lfa_agent.build_state(seeds_lib.seed_config(config, s)) for s in layout.read_seeds(wd)])
 
 
 @pytest.mark.parametrize("field, value, message", [
@@ -391,7 +440,7 @@ def _fresh_state(wd):
 ])
 def test_validate_names_the_field_and_its_range_before_anything_runs(tmp_path, field, value, message):
   with pytest.raises(ValueError, match=message):
-    trainer.Trainer(_tiny(**{field: value}), str(tmp_path / "run"), progress=False)
+    loop.train(_tiny(**{field: value}), str(tmp_path / "run"), progress=False)
   assert not (tmp_path / "run").exists()
 
 
@@ -408,3 +457,27 @@ def test_train_cli_refuses_mistakes_in_one_line_with_exit_2(tmp_path):
   assert "eval.every must be an integer >= 1" in _error_line(_train_cli(wd, "--config.eval.every=0"))
   assert "unknown environment" in _error_line(_train_cli(wd, "--config.env_name=no_such_env"))
   assert not wd.exists()
+
+
+def test_an_older_layout_workdir_still_evaluates_but_does_not_resume(tmp_path):
+  """A single run of the layout before `lfa_jax.run.layout` (metrics.jsonl and an unstacked checkpoint at the
+  top, no seeds.json): evaluation and its log still read it; resuming it is refused, writing nothing."""
+  wd = tmp_path / "old"
+  c = _tiny()
+  ckpt_lib.write_config(wd, c)
+  state = lfa_agent.build_state(c)
+  ckpt = ckpt_lib.Checkpointer(wd)
+  ckpt.save(1, state, {"env_steps": 3072, "stage": lfa_agent.STAGE_JOINT}, eval_return=10.0)
+  ckpt.close()
+  record = {"step": 3072, "eval/return_mean": 10.0}
+  (wd / metrics.METRICS_FILE).write_text(json.dumps(record) + "\n")
+  files = lambda: sorted((str(p.relative_to(wd)), p.stat().st_mtime_ns) for p in wd.rglob("*"))
+  before = files()
+  with pytest.raises(ckpt_lib.CheckpointError, match="older layout"):
+    loop.train(c, str(wd), progress=False)
+  assert files() == before
+  assert layout.read_seeds(wd) == [c.seed] and layout.read_metrics(wd) == [record]
+  agent = export.load_agent(wd)
+  assert agent.config.seed == c.seed and "env step 3072" in agent.source
+  for a, b in zip(jax.tree_util.tree_leaves(agent.params), jax.tree_util.tree_leaves(state.params), strict=True):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
