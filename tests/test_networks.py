@@ -18,6 +18,7 @@ import pytest
 from scipy import special, stats
 
 from lfa_jax import config as config_lib
+from lfa_jax import presets
 from lfa_jax.nets import networks as nets
 
 B = 4
@@ -419,7 +420,7 @@ def _carracing_policy(cfg, noise: float):
 
 
 def test_carracing_initial_policy_accelerates_more_than_it_brakes():
-  cfg = config_lib.load_config_file("carracing")
+  cfg = presets.load_config_file("carracing")
   assert tuple(cfg.net.init_action_mean) == (0.0, 0.5, -1.0)
   (steer, gas, brake), brake_on = _carracing_policy(cfg, noise=cfg.train.noise_start)
   assert brake < 0.1 * gas and gas > 0.4 and brake_on < 0.1, (gas, brake, brake_on)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from lfa_jax import config as config_lib
+from lfa_jax import presets
 from lfa_jax.run import plan
 
 TIMINGS = plan.Timings(pretrain_ms=100.0, rep_ms=1000.0, ppo_ms=300.0, act_ms=2.0, act_eval_ms=1.0,
@@ -10,7 +10,7 @@ TIMINGS = plan.Timings(pretrain_ms=100.0, rep_ms=1000.0, ppo_ms=300.0, act_ms=2.
 
 
 def _cpu_config(*overrides):
-  return plan.apply_overrides(config_lib.load_config_file("takecover,cpu"), list(overrides))
+  return plan.apply_overrides(presets.load_config_file("takecover,cpu"), list(overrides))
 
 
 def test_estimate_sums_the_takecover_cpu_schedule():

@@ -1,4 +1,4 @@
-"""lfa_jax.presets and lfa_jax.config.load_config_file: the presets are the old config files, field for field.
+"""lfa_jax.presets and its load_config_file: the presets are the old config files, field for field.
 
 tests/data/legacy_configs.json holds `to_dict()` of every configs/*.py file as it was before the
 presets replaced them (loaded from those files, with `default_config()` of the same commit).
@@ -83,30 +83,30 @@ def test_old_names_and_paths_still_load(name, monkeypatch, tmp_path):
   monkeypatch.chdir(ROOT)
   for form in (name, f"configs/{name}.py", str(ROOT / "configs" / f"{name}.py"),
                f"configs/experiment.py:{SPECS[name][0]}", str(ROOT / "configs" / f"experiment.py:{SPECS[name][-1]}")):
-    assert_same_as_old(config_lib.load_config_file(form), name)
+    assert_same_as_old(presets.load_config_file(form), name)
   monkeypatch.chdir(tmp_path)  # outside the checkout: configs/experiment.py is not there, the preset is
-  assert_same_as_old(config_lib.load_config_file(f"configs/experiment.py:{SPECS[name][0]}"), name)
-  assert_same_as_old(config_lib.load_config_file(f"configs/{name}.py"), name)
+  assert_same_as_old(presets.load_config_file(f"configs/experiment.py:{SPECS[name][0]}"), name)
+  assert_same_as_old(presets.load_config_file(f"configs/{name}.py"), name)
 
 
 def test_experiment_file_defaults_to_takecover_and_a_copied_file_still_loads(tmp_path, monkeypatch):
   monkeypatch.chdir(ROOT)
-  assert_same_as_old(config_lib.load_config_file("configs/experiment.py"), "takecover")
-  assert_same_as_old(config_lib.load_config_file("experiment"), "takecover")
+  assert_same_as_old(presets.load_config_file("configs/experiment.py"), "takecover")
+  assert_same_as_old(presets.load_config_file("experiment"), "takecover")
   mine = tmp_path / "mine.py"
   mine.write_text("from lfa_jax import presets\n\n\ndef get_config(spec='carracing,cpu'):\n"
                   "  c = presets.get_config(spec)\n  c.train.num_envs = 4\n  return c\n")
-  c = config_lib.load_config_file(str(mine))
+  c = presets.load_config_file(str(mine))
   assert (c.env_name, c.train.num_envs, c.train.total_steps) == ("carracing", 4, 200_000)
-  assert config_lib.load_config_file(f"{mine}:takecover,sac_stack").algo == "sac_stack"
+  assert presets.load_config_file(f"{mine}:takecover,sac_stack").algo == "sac_stack"
   # A file of an old name that exists wins over the preset of that name.
   (tmp_path / "configs").mkdir()
   (tmp_path / "configs" / "takecover_cpu.py").write_text(mine.read_text())
-  assert config_lib.load_config_file(str(tmp_path / "configs" / "takecover_cpu.py")).env_name == "carracing"
+  assert presets.load_config_file(str(tmp_path / "configs" / "takecover_cpu.py")).env_name == "carracing"
   (tmp_path / "configs" / "bad.py").write_text("def get_config():\n  c = __import__('lfa_jax.presets').presets"
                                                 ".get_config('smoke')\n  c.train.total_stepz = 1\n  return c\n")
   with pytest.raises(KeyError, match="unknown config key 'train.total_stepz'"):
-    config_lib.load_config_file(str(tmp_path / "configs" / "bad.py"))
+    presets.load_config_file(str(tmp_path / "configs" / "bad.py"))
 
 
 def test_every_environment_runs_every_algorithm_and_budget():
@@ -160,20 +160,20 @@ def test_bad_specs_say_what_is_wrong(spec, message):
     presets.get_config(spec)
   if spec != "takecover_cpu":  # an old name, which load_config_file takes
     with pytest.raises(ValueError, match=message):
-      config_lib.load_config_file(spec)
+      presets.load_config_file(spec)
 
 
 def test_unknown_names_and_paths_list_the_presets(tmp_path):
   for name in ("no_such_config", "takecover_dreamer", f"{tmp_path}/configs/no_such.py", "mine.py",
                "configs/takecover_cpu.py:x", "takecover:cpu"):
-    with pytest.raises(config_lib.ConfigNotFoundError) as e:
-      config_lib.load_config_file(name)
+    with pytest.raises(presets.ConfigNotFoundError) as e:
+      presets.load_config_file(name)
     assert isinstance(e.value, FileNotFoundError) and isinstance(e.value, ValueError)
     assert "known configs" in str(e.value) or "takes a ':'" in str(e.value)
     if "known configs" in str(e.value):
       assert presets.known_blocks() in str(e.value)
-  with pytest.raises(config_lib.ConfigNotFoundError, match="unknown preset block.*'foo'"):
-    config_lib.load_config_file("smoke,foo")
+  with pytest.raises(presets.ConfigNotFoundError, match="unknown preset block.*'foo'"):
+    presets.load_config_file("smoke,foo")
 
 
 def test_config_flag_takes_every_form_and_overrides(monkeypatch, tmp_path):
@@ -181,7 +181,7 @@ def test_config_flag_takes_every_form_and_overrides(monkeypatch, tmp_path):
   for form, name in (("configs/takecover_cpu.py", "takecover_cpu"), ("takecover,cpu,ppo_stack", "takecover_ppo_stack_cpu"),
                      ("configs/experiment.py:smoke,sac_stack", "smoke_sac_stack"), ("smoke_ppo_stack", "smoke_ppo_stack")):
     fv = flags.FlagValues()
-    holder = config_lib.config_flag("config", flag_values=fv)
+    holder = presets.config_flag("config", flag_values=fv)
     argv = ["prog", f"--config={form}", "--config.seed=7", "--config.train.num_envs=2"]
     monkeypatch.setattr(sys, "argv", argv)
     fv(argv)
@@ -193,12 +193,12 @@ def test_config_flag_takes_every_form_and_overrides(monkeypatch, tmp_path):
     with pytest.raises(AttributeError):  # locked, as config_flags' configs are
       c.train.total_stepz = 1
   fv = flags.FlagValues()
-  holder = config_lib.config_flag("cfg", default="smoke", flag_values=fv)
+  holder = presets.config_flag("cfg", default="smoke", flag_values=fv)
   monkeypatch.setattr(sys, "argv", ["prog"])
   fv(["prog"])
   assert_same_as_old(holder.value, "smoke")
   fv = flags.FlagValues()
-  config_lib.config_flag("config", flag_values=fv)
+  presets.config_flag("config", flag_values=fv)
   monkeypatch.setattr(sys, "argv", ["prog", "--config=takecover,dreamer"])
   with pytest.raises(flags.IllegalFlagValueError, match="unknown preset block"):
     fv(["prog", "--config=takecover,dreamer"])
@@ -219,5 +219,5 @@ def test_every_documented_config_loads(monkeypatch):
       if "$" in arg or "<" in arg or arg == "instead":
         continue
       seen.add(arg)
-      config_lib.load_config_file(arg)
+      presets.load_config_file(arg)
   assert "configs/takecover_cpu.py" in seen  # results/ keeps the old paths
