@@ -374,7 +374,7 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     float32 elsewhere (`lfa_jax.hardware`). On an AMX-BF16 CPU the representation update
     at batch 256 goes from 2.03 s to 0.96 s and an acting call at batch 8 from 3.8 to
     1.9 ms (bin/bench_learner.py); on a Xeon without bf16 it is emulated and barely faster
-    than f32. The smoke config learns the toy task as well in bf16 as in f32 (tests/test_loop.py).
+    than f32. The smoke config learns the toy task as well in bf16 as in f32 (tests/run/test_loop.py).
   * sac.update_every 1 -> 8 and sac.batch 256 -> 128 (the sac_stack baseline's, through
     `baseline_config`): one SAC update (encoder forward + backward, plus two forward passes
     over the next stacks) costs a large fraction of a second here, so one per env step over

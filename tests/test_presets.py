@@ -1,6 +1,6 @@
 """lfa_jax.presets and its load_config_file: the presets are the old config files, field for field.
 
-tests/data/legacy_configs.json holds `to_dict()` of every configs/*.py file as it was before the
+tests/fixtures/legacy_configs.json holds `to_dict()` of every configs/*.py file as it was before the
 presets replaced them (loaded from those files, with `default_config()` of the same commit).
 """
 
@@ -16,7 +16,7 @@ from lfa_jax import config as config_lib
 from lfa_jax import presets
 
 ROOT = Path(__file__).resolve().parents[1]
-FIXTURE = json.loads((Path(__file__).parent / "data" / "legacy_configs.json").read_text())
+FIXTURE = json.loads((Path(__file__).parent / "fixtures" / "legacy_configs.json").read_text())
 OLD = FIXTURE["configs"]
 
 # Every old file, with the specs that must give its config (every order of the blocks).

@@ -14,7 +14,7 @@ observation_space Box(0, 255, [S, S, C], uint8). The learner scales to [0, 1].
 ViZDoom renders 160x120 RGB24, converted to luma Y = 0.299 R + 0.587 G + 0.114 B
 (OpenCV's RGB2GRAY, exact to rounding) and resized with INTER_AREA. vizdoom's
 own GRAY8 format is not that Y (it weighs red far less; frames differ by up to
-~20 levels, see tests/test_envs.py), so it is not used.
+~20 levels, see tests/envs/test_envs.py), so it is not used.
 
 Options (all environments): frame_skip (0 = the environment's default: 4 for
 ViZDoom, 1 otherwise; agent steps repeat the action and sum the rewards,

@@ -12,7 +12,7 @@ from lfa_jax import config as config_lib
 from lfa_jax import presets
 from lfa_jax.run import ablate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--config.train.total_steps=512", "--config.eval.every=512", "--config.eval.episodes=2",
         "--config.log.checkpoint_every=512"]
 SEEDS = "0,42,123,456,789"  # bin/ablate.py's default --seeds

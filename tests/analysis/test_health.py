@@ -20,7 +20,7 @@ from lfa_jax.rl import losses
 from lfa_jax.run import evaluation
 from lfa_jax.run import seeds as seeds_lib
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _toy_env_fn(size=32):

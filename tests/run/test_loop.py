@@ -23,7 +23,7 @@ from lfa_jax.run import export, metrics
 from lfa_jax.run import layout, loop
 from lfa_jax.run import seeds as seeds_lib
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _tiny(**overrides):

@@ -17,7 +17,7 @@ from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax.run import evaluation, export
 from lfa_jax.run import seeds as seeds_lib
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("seed", [0, 42, 123, 456, 789])
