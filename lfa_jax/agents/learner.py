@@ -48,9 +48,10 @@ class TrainState:
 
 
 class Rollout(NamedTuple):
-  """What ppo_update needs from a rollout, time-major [T, N].
+  """What a PPO update needs from a rollout, time-major [T, N] (LFA's and ppo_stack's).
 
-  x [T, N, X] policy inputs as acted; actions [T, N] or [T, N, A] as sampled (before
+  x [T, N, X] policy inputs as acted (LFA: the stored latents; ppo_stack: the u8 frame
+  stacks [T, N, H, W, kC], which its update encodes); actions [T, N] or [T, N, A] as sampled (before
   clipping); logp, values, rewards, discounts [T, N]; last_value [N]. Rewards already
   include the bootstrap gamma * V(final obs) at time-limit truncations; discounts are
   gamma * (1 - done). noise_std [T, N] is the exploration noise std each action was drawn

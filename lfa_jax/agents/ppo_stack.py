@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import Any, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -51,26 +51,6 @@ class PPOState:
   key: jax.Array
   updates: jax.Array         # ppo_update calls applied
   nonfinite_steps: jax.Array  # minibatch steps skipped for a non-finite loss or gradient
-
-
-class StackRollout(NamedTuple):
-  """Time-major [T, N]: obs u8[T, N, H, W, kC]; actions [T, N] | [T, N, A]; the rest f32 [T, N]; last_value [N].
-
-  rewards include the bootstrap gamma * V(final stack) at truncations (already scaled);
-  discounts are gamma * (1 - done). noise_std [T, N]: the exploration noise std of each
-  action (see `losses.PPOBatch`); None: no noise. mask [T, N]: 0 at steps lost to an env
-  crash (their reward is their own value, so their advantage is 0 and the step before
-  bootstraps from it), left out of the loss; None: all count.
-  """
-  obs: jax.Array
-  actions: jax.Array
-  logp: jax.Array
-  values: jax.Array
-  rewards: jax.Array
-  discounts: jax.Array
-  last_value: jax.Array
-  noise_std: Any = None
-  mask: Any = None
 
 
 def make_spec(obs_shape, action_spec: nets.ActionSpec, config) -> nets.NetSpec:
@@ -122,12 +102,12 @@ def stack_ppo_loss(params: nets.Params, batch: losses.PPOBatch, loss_cfg: Mappin
   return losses.ppo_loss_from_config(params, batch._replace(x=features(params, batch.x)), loss_cfg)
 
 
-def update_step(state: PPOState, rollout: StackRollout, config) -> tuple[PPOState, dict]:
+def update_step(state: PPOState, rollout: learner_lib.Rollout, config) -> tuple[PPOState, dict]:
   """One PPO update (`rl.ppo_update` on `stack_ppo_loss`) of all params on a rollout; `config` frozen."""
   loss_cfg, train_cfg = config["loss"], config["train"]
   key, k_perm = jax.random.split(state.key)
   out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg), learner_lib.make_optimizer(config["optim"]),
-                      state.params, state.opt_state, k_perm, rollout.obs, rollout, lam=loss_cfg["lam"],
+                      state.params, state.opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
                       epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"])
   metrics = dict(out.metrics, **{"ppo/grad_norm": out.grad_norm, "nonfinite": out.skipped,
                                  "ppo/advantage_mean": jnp.mean(out.advantages)})
@@ -190,7 +170,7 @@ class Agent(stack.StackAgent):
     t = self.config.train
     return learner_lib.noise_scale(env_steps, t.total_steps, t.noise_start, t.noise_end)
 
-  def _collect(self, run: stack.StackSeed, params, noise, key) -> StackRollout:
+  def _collect(self, run: stack.StackSeed, params, noise, key) -> learner_lib.Rollout:
     cfg = self.config
     t_len, n = int(cfg.train.rollout_len), int(cfg.train.num_envs)
     gamma, scale = float(cfg.loss.gamma), float(cfg.loss.reward_scale)
@@ -218,7 +198,8 @@ class Agent(stack.StackAgent):
     key, k_last = jax.random.split(key)
     last_value = np.asarray(act(params, run.stacks, noise, k_last).value)
     noise_std = np.full((t_len, n), 0.0 if spec.discrete else noise, np.float32)
-    return StackRollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
+    # LFA's rollout type, its policy input x holding the stacks (u8 [T, N, H, W, kC]).
+    return learner_lib.Rollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
 
   def iteration(self, state, env_steps: int):
     tick = time.perf_counter()

@@ -15,6 +15,7 @@ from lfa_jax import agents
 from lfa_jax import config as config_lib
 from lfa_jax import presets
 from lfa_jax import rl
+from lfa_jax.agents import learner as learner_lib
 from lfa_jax.agents import ppo_stack, sac_stack
 from lfa_jax.data import framestack
 from lfa_jax.envs import toy
@@ -328,7 +329,7 @@ def test_ppo_update_is_one_jit_and_learns_a_fixed_batch():
                                ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c)), c)
   rng = np.random.default_rng(0)
   t, n = 4, 4
-  ro = ppo_stack.StackRollout(
+  ro = learner_lib.Rollout(
       rng.integers(0, 256, (t, n, *STACK)).astype(np.uint8), rng.integers(0, 3, (t, n)).astype(np.int32),
       np.full((t, n), -np.log(3), np.float32), np.zeros((t, n), np.float32), rng.normal(size=(t, n)).astype(np.float32),
       np.full((t, n), 0.99, np.float32), np.zeros(n, np.float32))
@@ -448,7 +449,7 @@ def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
   assert summary["last_eval"][str(c.seed)] > toy.single_frame_return(32, 32) + 6.0
 
 
-def _first_rollout(c, patch=None) -> ppo_stack.StackRollout:
+def _first_rollout(c, patch=None) -> learner_lib.Rollout:
   """The rollout the first update of a one-seed ppo_stack agent learns from (its stage's first step).
 
   `patch(agent)` may change the agent (its envs) before that step.
@@ -478,7 +479,7 @@ def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack()
   c = _tiny("smoke,ppo_stack")
   ro = _first_rollout(c)
   t_len, n = c.train.rollout_len, c.train.num_envs
-  chex.assert_shape(ro.obs, (t_len, n, 32, 32, K))
+  chex.assert_shape(ro.x, (t_len, n, 32, 32, K))
   ends = np.arange(t_len) % 32 == 31
   np.testing.assert_array_equal(ro.discounts[ends], 0.0)
   np.testing.assert_allclose(ro.discounts[~ends], c.loss.gamma)
@@ -486,10 +487,10 @@ def test_ppo_rollout_cuts_and_bootstraps_at_truncations_and_restarts_the_stack()
   assert np.all(np.abs(raw - np.round(raw)) > 1e-6)  # {0, 1} plus gamma * V(final stack)
   np.testing.assert_array_equal(ro.rewards[~ends], np.round(ro.rewards[~ends]))  # the toy's own 0 / 1
   for t in np.flatnonzero(ends)[:-1] + 1:  # first step of the next episode: four copies of one frame
-    frames = ro.obs[t]
+    frames = ro.x[t]
     for j in range(1, K):
       np.testing.assert_array_equal(frames[..., j], frames[..., 0])
-  assert not all(np.array_equal(ro.obs[5][..., j], ro.obs[5][..., 0]) for j in range(1, K))
+  assert not all(np.array_equal(ro.x[5][..., j], ro.x[5][..., 0]) for j in range(1, K))
 
 
 def test_a_baseline_of_several_seeds_is_one_workdir_that_resumes(tmp_path):
