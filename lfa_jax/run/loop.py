@@ -62,8 +62,9 @@ class Stage(NamedTuple):
 
   step(state, env_steps) -> (state, StepOut); done(env_steps) -> bool, checked before
   every step. One checkpoint every `save_every` units of the stage's work (0: only at
-  the stage's end), counted by progress() (None: env steps). evaluates: evaluations every eval.every env steps. finish(state, env_steps)
-  -> per-seed metrics written when the stage ends (None: nothing).
+  the stage's end), counted by progress() (None: env steps). evaluates: an evaluation
+  every eval.every env steps and at the end of training. finish(state, env_steps) ->
+  per-seed metrics written when the stage ends (None: nothing).
   """
   name: str
   step: Callable[[Any, int], tuple]
