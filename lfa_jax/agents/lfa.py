@@ -29,6 +29,7 @@ multi-seed run is a run of seed s alone. The representation health figures
 from __future__ import annotations
 
 import functools
+import logging
 import time
 from typing import Optional, Sequence
 
@@ -46,6 +47,8 @@ from lfa_jax import rl
 from lfa_jax.data.replay import ReplayBuffer
 from lfa_jax.run import loop
 from lfa_jax.run import seeds as seeds_lib
+
+log = logging.getLogger(__name__)
 
 ALGO = "lfa"
 STAGE_COLLECT, STAGE_PRETRAIN, STAGE_JOINT = "collect", "pretrain", "joint"
@@ -271,7 +274,7 @@ class Agent:
       try:
         run.close()
       except Exception:  # close every seed's envs even if one fails
-        pass
+        log.exception("closing seed %d", run.seed)
 
   # -- stage 1 ------------------------------------------------------------------------
 

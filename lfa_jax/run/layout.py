@@ -75,15 +75,6 @@ def read_metrics(workdir: str | os.PathLike, seed: Optional[int] = None) -> list
   return metrics_lib.read_metrics(metrics_path(workdir, seed))
 
 
-def write_json(path: str | os.PathLike, obj) -> None:
-  """Writes `obj` as JSON atomically (a temp file, then a rename)."""
-  path = Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_suffix(path.suffix + ".tmp")
-  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-  os.replace(tmp, path)
-
-
 def read_summary(workdir: str | os.PathLike) -> Optional[dict]:
   path = Path(workdir) / SUMMARY_FILE
   return json.loads(path.read_text()) if path.exists() else None

@@ -164,7 +164,7 @@ class Loop:
       dirs = [layout.seed_dir(self.workdir, s) for s in self.seeds]
       ckpt_lib.check_writable(self.workdir, self.workdir / ckpt_lib.CHECKPOINT_DIR, *dirs)
       ckpt_lib.write_config(self.workdir, self.config)
-      layout.write_json(self.workdir / layout.SEEDS_FILE, {"seeds": self.seeds})
+      ckpt_lib.write_json_atomic(self.workdir / layout.SEEDS_FILE, {"seeds": self.seeds})
       for c, d in zip(self.agent.configs, dirs):
         ckpt_lib.write_config(d, c)
       self.checkpointer = ckpt_lib.Checkpointer(self.workdir, keep=self.config.log.keep)
@@ -253,16 +253,19 @@ class Loop:
     self._progress_at_save = self._stage_progress()
     self.write_summary()
 
+  def _variant(self) -> str:
+    """LFA's variant, or the baseline's algo (the name of a row in the reports)."""
+    return self.config.get("variant", self.agent.algo) if self.agent.algo == "lfa" else self.agent.algo
+
   def write_summary(self) -> dict:
-    summary = {"algo": self.agent.algo, "variant": self.config.get("variant", self.agent.algo)
-               if self.agent.algo == "lfa" else self.agent.algo,
+    summary = {"algo": self.agent.algo, "variant": self._variant(),
                "env_name": self.config.env_name, "seeds": self.seeds, "seed_exec": self.seed_exec,
                "backend": jax.default_backend(), "env_steps": self.env_steps,
                "total_steps": int(self.config.train.total_steps), "stage": self.host["stage"],
                "wall_s": self.wall_s(),
                "last_eval": {str(s): h["last_eval"] for s, h in zip(self.seeds, self.host["per_seed"])},
                "best_eval": {str(s): h["best_eval"] for s, h in zip(self.seeds, self.host["per_seed"])}}
-    layout.write_json(self.workdir / layout.SUMMARY_FILE, summary)
+    ckpt_lib.write_json_atomic(self.workdir / layout.SUMMARY_FILE, summary)
     return summary
 
   # -- booking ------------------------------------------------------------------------
@@ -332,7 +335,7 @@ class Loop:
   def run(self) -> dict:
     from tqdm import tqdm
     cfg = self.config
-    desc = f"{self.write_summary()['variant']} x{len(self.seeds)}" if len(self.seeds) > 1 else None
+    desc = f"{self._variant()} x{len(self.seeds)}" if len(self.seeds) > 1 else None
     with StopFlag() as stop, tqdm(total=int(cfg.train.total_steps), initial=self.env_steps, unit="step",
                                   disable=not self.progress, dynamic_ncols=True, smoothing=0.05, desc=desc) as bar:
       try:
