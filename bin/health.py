@@ -3,6 +3,11 @@
 
   python bin/health.py --workdir runs/tc --out health.json --grid grid.png
   python bin/health.py --workdir results/takecover --frames 2048
+  python bin/health.py --workdir results/takecover --ceiling_steps 3000
+
+With --ceiling_steps, also fits fresh one-frame and two-frame predictors on the frozen
+encoder (lfa_jax/analysis/ceiling.py): how low the predictor's error against copying can go
+for this encoder and environment.
 
 Prints KL (total), active units, the share of the mean-frame-to-perfect NLL gap that the
 reconstruction closes (at z = mu and at a posterior sample), pixel R^2 and the predictor's
@@ -20,13 +25,18 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir or exported fo
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint to measure (default: best, else latest).")
 _FRAMES = flags.DEFINE_integer("frames", 1024, "Held-out frames.")
 _OUT = flags.DEFINE_string("out", None, "Write the figures here as JSON.")
+_CEILING_STEPS = flags.DEFINE_integer("ceiling_steps", 0, "Fit fresh predictors on the frozen encoder for this "
+                                      "many Adam steps (0: skip).")
+_CEILING_FRAMES = flags.DEFINE_integer("ceiling_frames", 10_000, "Random-policy frames of the training seeds to "
+                                       "fit them on.")
 _GRID = flags.DEFINE_string("grid", None, "Write a PNG grid of frames, reconstructions and predictions here.")
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  diagnose.workdir_health(_WORKDIR.value, _STEP.value, _FRAMES.value, _OUT.value, _GRID.value)
+  diagnose.workdir_health(_WORKDIR.value, _STEP.value, _FRAMES.value, _OUT.value, _GRID.value,
+                          _CEILING_STEPS.value, _CEILING_FRAMES.value)
   return 0
 
 

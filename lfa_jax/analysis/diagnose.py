@@ -37,11 +37,19 @@ USER_ERRORS = (health.HealthError,)
 
 
 def workdir_health(workdir, step: Optional[int] = None, frames: int = 1024, out: Optional[str] = None,
-                   grid: Optional[str] = None) -> dict:
+                   grid: Optional[str] = None, ceiling_steps: int = 0, ceiling_frames: int = 10_000) -> dict:
   """Health figures of the agent in `workdir` (checkpoint `step`: default best, else latest) on `frames`
-  held-out frames, printed; written as JSON to `out` and as a PNG grid to `grid` when given."""
+  held-out frames, printed; written as JSON to `out` and as a PNG grid to `grid` when given.
+
+  With `ceiling_steps` > 0, also fits fresh one-frame and two-frame predictors for that many
+  steps on the frozen encoder over `ceiling_frames` random-policy frames of the training
+  seeds (`lfa_jax.analysis.ceiling`), and adds their figures under 'predictor_ceiling'.
+  """
   if frames < 2:
     raise ValueError(f"--frames must be >= 2, got {frames}")
+  if ceiling_steps < 0 or (ceiling_steps and ceiling_frames < 100):
+    raise ValueError(f"--ceiling_steps must be >= 0 and --ceiling_frames >= 100, got {ceiling_steps} and "
+                     f"{ceiling_frames}")
   figures, params, held = saved_health(workdir, step, frames)
   if grid:
     health.write_grid(params, held, grid)
@@ -49,6 +57,19 @@ def workdir_health(workdir, step: Optional[int] = None, frames: int = 1024, out:
   for k in SUMMARY:
     v = figures[k]
     print(f"  {k:18s} {v if v is None or isinstance(v, int) else round(v, 4)}")
+  if ceiling_steps:
+    from lfa_jax.analysis import ceiling
+    from lfa_jax.run import export
+    config = export.load_agent(workdir, step).config
+    env_fn = envs_lib.make_env_fn(config)
+    train = health.collect_frames(env_fn, [seeds_lib.train_env_seed(config, i)
+                                           for i in range(int(config.train.num_envs))], ceiling_frames)
+    figures["predictor_ceiling"] = ceiling.predictor_ceiling(params, train, held, ceiling_steps,
+                                                             agent_ratio=figures["pred_vs_copy"])
+    for name, fig in figures["predictor_ceiling"].items():
+      if isinstance(fig, dict):
+        print(f"  fresh predictor, {name:10s} held-out error / copying {fig['held_vs_copy']:.4f} "
+              f"(validation {fig['val_vs_copy']:.4f} at step {fig['step']}, {fig['examples']} training pairs)")
   if out:
     with open(out, "w") as f:
       json.dump(figures, f, indent=1)
