@@ -88,6 +88,9 @@ def default_config() -> ml_collections.ConfigDict:
   c.loss.pred_coef = 1.0
   # Weight of the PPO loss recomputed through the encoder in the representation loss.
   c.loss.policy_coef = 0.1
+  # Multiplies the critic's regression (value_coef, q_coef) inside that policy term only; the PPO update
+  # keeps value_coef. 0 leaves the encoder the clipped surrogate and the entropy bonus.
+  c.loss.rep_critic_scale = 1.0
   # Stop the gradient through the prediction target mu_{t+1}.
   c.loss.stop_grad_target = True
   # PPO clip range.
@@ -225,6 +228,7 @@ NUMERIC_RANGES = (
     ("loss.beta", "float", 0, None, ""),
     ("loss.pred_coef", "float", 0, None, ""),
     ("loss.policy_coef", "float", 0, None, ""),
+    ("loss.rep_critic_scale", "float", 0, None, ""),
     ("loss.clip", "float", "(0", None, ""),
     ("loss.value_coef", "float", 0, None, ""),
     ("loss.entropy_coef", "float", 0, None, ""),

@@ -229,7 +229,8 @@ def _loss_terms(encoder, params: nets.Params, batch, policy_batch, key: jax.Arra
   if policy_batch is not None:
     _, m = losses.policy_term(p, policy_batch, loss_cfg)
     c = loss_cfg["policy_coef"]
-    critic = loss_cfg["value_coef"] * m["ppo/value_loss"] + loss_cfg["q_coef"] * m.get("ppo/q_loss", 0.0)
+    critic = loss_cfg.get("rep_critic_scale", 1.0) * (loss_cfg["value_coef"] * m["ppo/value_loss"]
+                                                      + loss_cfg["q_coef"] * m.get("ppo/q_loss", 0.0))
     terms += [c * m["ppo/policy_loss"], c * critic, -c * loss_cfg["entropy_coef"] * m["ppo/entropy"]]
   return jnp.stack(terms), _loss_terms_names(spec, policy_batch is not None)
 

@@ -313,14 +313,17 @@ def policy_term(params: nets.Params, policy_batch: PolicyObsBatch, loss_cfg: Map
   """The PPO loss of rollout samples with mu_t recomputed by the current encoder: (loss, PPO metrics).
 
   zhat_t is taken as acted (stop-gradient) and the actor, critic and Q head are held fixed,
-  so the gradient of this term reaches the encoder only.
+  so the gradient of this term reaches the encoder only. `rep_critic_scale` multiplies the
+  critic's regression weights (value_coef, q_coef) here.
   """
   frozen = params.replace(actor=jax.lax.stop_gradient(params.actor),
                           critic=jax.lax.stop_gradient(params.critic),
                           q=jax.lax.stop_gradient(params.q))
   mu_p, _ = nets.encode(params, policy_batch.obs)
   x = nets.policy_input(params.spec, mu_p, jax.lax.stop_gradient(policy_batch.zhat))
-  return ppo_loss_from_config(
+  scale = loss_cfg.get("rep_critic_scale", 1.0)
+  return ppo_loss(
       frozen, PPOBatch(x, policy_batch.actions, policy_batch.logp, policy_batch.advantages, policy_batch.returns,
                        policy_batch.noise_std),
-      loss_cfg)
+      loss_cfg["clip"], scale * loss_cfg["value_coef"], loss_cfg["entropy_coef"], loss_cfg["normalize_advantages"],
+      scale * loss_cfg["q_coef"])

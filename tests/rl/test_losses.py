@@ -327,6 +327,24 @@ def test_representation_loss_is_the_weighted_sum(small_params, batches, config):
   np.testing.assert_allclose(total_1, metrics["vae/loss"] + 0.7 * metrics["pred/loss"], rtol=1e-6)
 
 
+def test_rep_critic_scale_weights_only_the_critic_regression_of_the_policy_term(small_params, batches, config):
+  """policy_term(scale) = surrogate + scale * value_coef * value MSE - entropy; the PPO update is untouched."""
+  params = small_params["discrete"]
+  spec = params.spec.action
+  policy_batch = batches.policy(spec)
+  base = loss_cfg(config, value_coef=0.5, q_coef=0.0)
+  full, m = losses.policy_term(params, policy_batch, dict(base, rep_critic_scale=1.0))
+  assert float(m["ppo/value_loss"]) > 1e-6
+  for scale in (0.0, 0.25, 3.0):
+    term, ms = losses.policy_term(params, policy_batch, dict(base, rep_critic_scale=scale))
+    expected = (m["ppo/policy_loss"] + scale * 0.5 * m["ppo/value_loss"] - base["entropy_coef"] * m["ppo/entropy"])
+    np.testing.assert_allclose(term, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ms["ppo/value_loss"], m["ppo/value_loss"], rtol=1e-6)
+  # Without the key, the policy term is the scale-1 one.
+  default, _ = losses.policy_term(params, policy_batch, base)
+  np.testing.assert_allclose(default, full, rtol=1e-6)
+
+
 def test_policy_term_reaches_only_the_encoder_linearly(small_params, batches, config):
   """grad(policy_coef = c) = g0 + c (g1 - g0) for the encoder; nothing else sees the policy term."""
   params = small_params["discrete"]
