@@ -4,6 +4,7 @@
 # final and best), a uniformly random policy on the same seeds, held-out representation health with a
 # reconstruction grid, and a video of one evaluation episode (frame | reconstruction | prediction).
 #   bash scripts/collect_results.sh runs/defendline results/defendline "Defend the Line, defendline,cpu, seed 0"
+#   EVALS="final best random" JOBS=2 bash scripts/collect_results.sh runs/carracing results/carracing "CarRacing"
 set -euo pipefail
 run=$1
 out=$2
@@ -30,9 +31,28 @@ export.export_params(run, out, step=last)  # the final params, not the best-by-e
 export.export_params(run, f"{out}/best", step=best or last)
 print(f"final: checkpoint {last}; best: checkpoint {best}")
 PY
-python bin/evaluate.py --workdir "$out" --episodes "$episodes" --out "$out/eval_${episodes}_final.json" --video "$out/episode.mp4"
-python bin/evaluate.py --workdir "$out" --episodes "$episodes" --policy sample --out "$out/eval_${episodes}_final_sample.json"
-python bin/evaluate.py --workdir "$out/best" --episodes "$episodes" --out "$out/eval_${episodes}_best.json"
-python bin/evaluate.py --workdir "$out/best" --episodes "$episodes" --policy sample --out "$out/eval_${episodes}_best_sample.json"
-python bin/evaluate.py --workdir "$out" --episodes "$episodes" --policy random --out "$out/eval_${episodes}_random.json"
+evaluate() {  # one evaluation of the list: final | final_sample | best | best_sample | random
+  case $1 in
+    final) python bin/evaluate.py --workdir "$out" --episodes "$episodes" --out "$out/eval_${episodes}_final.json" --video "$out/episode.mp4" ;;
+    final_sample) python bin/evaluate.py --workdir "$out" --episodes "$episodes" --policy sample --out "$out/eval_${episodes}_final_sample.json" ;;
+    best) python bin/evaluate.py --workdir "$out/best" --episodes "$episodes" --out "$out/eval_${episodes}_best.json" ;;
+    best_sample) python bin/evaluate.py --workdir "$out/best" --episodes "$episodes" --policy sample --out "$out/eval_${episodes}_best_sample.json" ;;
+    random) python bin/evaluate.py --workdir "$out" --episodes "$episodes" --policy random --out "$out/eval_${episodes}_random.json" ;;
+    *) echo "unknown evaluation '$1' in EVALS; expected final, final_sample, best, best_sample or random" >&2; return 2 ;;
+  esac
+}
+# EVALS picks the evaluations; JOBS > 1 runs that many at once (each is one process on one env loop)
+names=${EVALS:-final final_sample best best_sample random}
+for name in $names; do
+  ( rc=0; evaluate "$name" > "$out/eval_${name}.log" 2>&1 || rc=$?; echo $rc > "$out/eval_${name}.rc" ) &
+  while (( $(jobs -rp | wc -l) >= ${JOBS:-1} )); do wait -n || true; done
+done
+wait
+failed=0
+for name in $names; do
+  tail -n 2 "$out/eval_${name}.log"
+  if [[ $(cat "$out/eval_${name}.rc") != 0 ]]; then failed=1; echo "evaluation $name failed: see $out/eval_${name}.log" >&2; fi
+done
+(( failed )) && exit 1
+for name in $names; do rm -f "$out/eval_${name}.log" "$out/eval_${name}.rc"; done
 python bin/health.py --workdir "$out" --out "$out/health_final.json" --grid "$out/health_grid_final.png"
