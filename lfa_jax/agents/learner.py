@@ -78,6 +78,26 @@ def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation
   )
 
 
+def scale_component(name: str, scale: float) -> optax.GradientTransformation:
+  """Multiplies the updates of one component of a parameter group (a dict such as {'encoder': ...,
+  'predictor': ...}) by `scale`; other components and groups without it pass unchanged."""
+  def update(updates, state, params=None):
+    del params
+    if isinstance(updates, dict) and name in updates:
+      updates = dict(updates, **{name: jax.tree_util.tree_map(lambda u: u * scale, updates[name])})
+    return updates, state
+  return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
+def make_rep_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation:
+  """The representation group's optimizer: `make_optimizer`, then the predictor's updates times
+  `optim.pred_lr_scale` (the same chain as `make_optimizer` when it is 1, so checkpoints match)."""
+  scale = float(optim_cfg.get("pred_lr_scale", 1.0))
+  if scale == 1.0:
+    return make_optimizer(optim_cfg)
+  return optax.chain(make_optimizer(optim_cfg), scale_component("predictor", scale))
+
+
 def _group(params: nets.Params, names) -> dict:
   return {n: getattr(params, n) for n in names}
 
@@ -87,7 +107,7 @@ def init_state(key: jax.Array, params: nets.Params, config: Mapping[str, Any]) -
   zero = lambda: jnp.zeros((), jnp.int32)  # distinct buffers: the state is donated
   return TrainState(
       params=params,
-      rep_opt_state=opt.init(_group(params, REP_GROUP)),
+      rep_opt_state=make_rep_optimizer(config["optim"]).init(_group(params, REP_GROUP)),
       policy_opt_state=opt.init(_group(params, POLICY_GROUP)),
       key=key, rep_steps=zero(), ppo_steps=zero(), nonfinite_steps=zero())
 
@@ -102,7 +122,7 @@ def _rep_grads(params: nets.Params, loss_fn):
 
 def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) -> tuple[TrainState, dict]:
   """One representation update (policy_batch None: Stage 1's L_VAE + L_pred); `config` frozen."""
-  opt = make_optimizer(config["optim"])
+  opt = make_rep_optimizer(config["optim"])
   key, k_loss = jax.random.split(state.key)
   loss_fn = functools.partial(losses.representation_loss, batch=batch, policy_batch=policy_batch,
                               key=k_loss, loss_cfg=config["loss"])

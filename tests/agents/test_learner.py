@@ -369,3 +369,27 @@ def test_noise_scale_schedule():
     chex.assert_shape(v, ())
     chex.assert_type(v, jnp.float32)
   np.testing.assert_allclose(values, [0.1, 0.055, 0.01, 0.01], rtol=1e-6)
+
+
+def test_pred_lr_scale_multiplies_only_the_predictors_step(small_params, batches, host_copy):
+  """One Stage 1 step from the same state: the predictor moves `scale` times as far; encoder and decoder
+  move exactly as with scale 1 (Adam's step does not depend on the scale of other components)."""
+  from conftest import small_config
+  spec = nets.ActionSpec("discrete", 3)
+  batch = batches.rep(spec)
+  before = host_copy(small_params["discrete"])
+  moved = {}
+  for scale in (1.0, 3.0):
+    cfg = small_config(q_head=True)
+    cfg.optim.pred_lr_scale = scale
+    params = jax.tree_util.tree_map(jnp.asarray, host_copy(before))
+    state = learner_lib.init_state(jax.random.PRNGKey(1), params, cfg)
+    state, metrics = learner_lib.Learner(cfg).pretrain_step(state, batch)
+    assert int(metrics["nonfinite"]) == 0
+    moved[scale] = {name: jax.tree_util.tree_map(lambda a, b: np.asarray(a) - b, getattr(state.params, name),
+                                                 getattr(before, name)) for name in REP}
+  for name in ("encoder", "decoder"):
+    chex.assert_trees_all_close(moved[3.0][name], moved[1.0][name], atol=1e-7, rtol=1e-5)
+  chex.assert_trees_all_close(moved[3.0]["predictor"],
+                              jax.tree_util.tree_map(lambda d: 3.0 * d, moved[1.0]["predictor"]), atol=1e-7, rtol=1e-5)
+  assert max(float(np.max(np.abs(d))) for d in jax.tree_util.tree_leaves(moved[1.0]["predictor"])) > 1e-6
