@@ -4,12 +4,20 @@
   python bin/evaluate.py --workdir runs/takecover --episodes 100 --out eval.json
   python bin/evaluate.py --workdir results/takecover --video takecover.mp4
   python bin/evaluate.py --workdir runs/ablate/joint --seed_index 2   # one seed of a multi-seed run
+  python bin/evaluate.py --workdir runs/ablate/joint --all_seeds --episodes 100 --policy greedy
+      # every seed's final params -> runs/ablate/joint/final_eval/greedy_100.json (bin/report.py --returns)
 
 Needs only the workdir: its config.json and checkpoints/ (or params/, the exported
 params without optimiser state; see `lfa_jax.run.export`). Seeds default to the run's
 'report' set (--seed_set), which never overlaps the training seeds nor the 'select'
 seeds on which the in-training evaluations chose the best checkpoint; the printed line
 and the --out JSON (seed_set, seeds) say which set was used. `lfa_jax.run.evaluate` does it.
+
+--all_seeds evaluates every seed of the workdir with its final params (the latest checkpoint,
+not the best), each on its own --episodes seeds of --seed_set, and writes
+<workdir>/final_eval/<policy>_<episodes>.json (or --out): per training seed its checkpoint,
+episode seeds, returns and mean. --policy random uses the same episode seeds. It cannot be
+combined with --seed_index, --step, --seeds or --video.
 """
 
 from absl import app, flags
@@ -32,13 +40,17 @@ _VIDEO = flags.DEFINE_string("video", None, "Record episode 0 as an mp4: frame |
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 100_000, "Step cap per episode.")
 _SEED_INDEX = flags.DEFINE_integer("seed_index", None, "Multi-seed workdir (bin/ablate.py): evaluate the seed at "
                                    "this position of its seeds.json alone.")
+_ALL_SEEDS = flags.DEFINE_bool("all_seeds", False, "Evaluate every seed of the workdir with its final params (latest "
+                               "checkpoint) and write <workdir>/final_eval/<policy>_<episodes>.json (or --out), "
+                               "which bin/report.py --returns reads. Not with --seed_index, --step, --seeds, --video.")
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   evaluate.evaluate_workdir(_WORKDIR.value, _STEP.value, _EPISODES.value, cli.int_list(_SEEDS), _SEED_SET.value,
-                            _POLICY.value, _OUT.value, _VIDEO.value, _MAX_STEPS.value, _SEED_INDEX.value)
+                            _POLICY.value, _OUT.value, _VIDEO.value, _MAX_STEPS.value, _SEED_INDEX.value,
+                            all_seeds=_ALL_SEEDS.value)
   return 0
 
 

@@ -4,23 +4,36 @@ Each root is an ablation folder (bin/ablate.py --workdir) of one environment; it
 variants (joint, nodp, rnn_pred, fixedrep) and the frame-stack baselines (ppo_stack,
 sac_stack). `ablations.md` (Table 4) has the LFA variants, `baselines.md` (Table 5) LFA
 (joint) and the baselines; each is written when it has a row besides joint. Per row and
-environment: the final evaluation return of each seed (its last `eval/return_mean`, which the
-trainers write at train.total_steps), mean +- std (ddof=1) over seeds, the 95% t interval of
+environment: the final evaluation return of each seed (by default its last `eval/return_mean`,
+which the trainers write at train.total_steps), mean +- std (ddof=1) over seeds, the 95% t interval of
 the mean, the IQM with a 95% stratified-bootstrap interval, and the training wall-clock (all
 its seeds in one process). Against `joint`: paired t-tests by seed with Bonferroni correction
 over the rows compared in that table, the 95% t interval of the mean difference and Cohen's d
 (paired, d_z). See `lfa_jax.analysis.stats`.
 
-A seed without a finished run (no metrics, or its last evaluation before train.total_steps)
-is missing. The report then stops and names the missing seeds, unless `allow_missing`, in
-which case it reports the seeds present, says which are missing, and pairs only the seeds
-both rows have. `write_report` is bin/report.py.
+Returns from final evaluations instead (`returns='final_eval:<policy>_<episodes>'`, bin/report.py
+--returns): each seed's return is the mean of its evaluation in `<variant>/final_eval/<name>.json`,
+which `bin/evaluate.py --workdir <variant> --all_seeds --policy <policy> --episodes <episodes>`
+writes (`lfa_jax.run.evaluate.evaluate_all_seeds`: the final params, the latest checkpoint, on the
+'report' episode seeds, never those the checkpoints were chosen on); the markdown says which
+source the returns come from. A missing file, or a seed it lacks, is an error naming that
+command. Extra rows (`extra_rows`, bin/report.py --extra_rows) are other policies of a variant,
+`<variant>:<policy>_<episodes>[=<label>]` (e.g. joint:random_100=Uniform random), read from the
+same files and compared against joint like a variant (paired by training seed; they count in
+the Bonferroni correction of their table: the baselines table for joint and the baselines, the
+ablations table for the other LFA variants); they need `returns` from final evaluations too.
+
+A seed without a finished run (no metrics, or its last evaluation before train.total_steps;
+with final evaluations, params before train.total_steps) is missing. The report then stops and
+names the missing seeds, unless `allow_missing`, in which case it reports the seeds present,
+says which are missing, and pairs only the seeds both rows have. `write_report` is bin/report.py.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -32,6 +45,9 @@ from lfa_jax.analysis import stats
 
 KEY = "eval/return_mean"
 REFERENCE = "joint"
+# Where a seed's return comes from: its last KEY (the default), or final_eval:<name> (module docstring).
+LAST_EVAL = "last_eval"
+FINAL_EVAL = "final_eval"
 # name, paper table, label of the row column, rows in the paper's order, row names
 TABLES = (
     ("ablations", "Ablations", "Table 4", "Variant", ("nodp", "rnn_pred", "fixedrep", "joint"),
@@ -47,8 +63,72 @@ def _json(path: Path):
   return json.loads(path.read_text()) if path.exists() else None
 
 
-def load_variant(workdir: Path, seeds=None) -> dict:
-  """Final returns and curves of one variant's seeds; lists the missing ones and why."""
+def _evaluate():
+  """lfa_jax.run.evaluate, which names the final-evaluation files (imported only when they are read)."""
+  from lfa_jax.run import evaluate
+  return evaluate
+
+
+def parse_returns(returns: Optional[str]) -> Optional[str]:
+  """None for 'last_eval' (the default), the final evaluation's name for 'final_eval:<policy>_<episodes>'."""
+  text = (returns or LAST_EVAL).strip()
+  if text == LAST_EVAL:
+    return None
+  kind, _, name = text.partition(":")
+  if kind != FINAL_EVAL or not name:
+    raise ValueError(f"--returns must be {LAST_EVAL!r} (each seed's last {KEY}) or {FINAL_EVAL}:<policy>_<episodes> "
+                     f"(its final evaluation by bin/evaluate.py --all_seeds, e.g. {FINAL_EVAL}:greedy_100), "
+                     f"got {text!r}")
+  _evaluate().parse_final_eval_name(name)
+  return name
+
+
+def load_final_eval(workdir: Path, name: str, seeds: Sequence[int], total: int) -> tuple[dict, dict, dict]:
+  """(returns {seed: mean}, missing {seed: why}, source) of the seeds of `workdir/final_eval/<name>.json`.
+
+  A missing file or seed raises FileNotFoundError / ValueError naming the bin/evaluate.py command
+  that writes it; a seed whose final params are before `total` env steps is missing (unfinished).
+  """
+  ev = _evaluate()
+  policy, episodes, seed_set = ev.parse_final_eval_name(name)
+  path = workdir / ev.FINAL_EVAL_DIR / f"{name}.json"
+  command = ev.final_eval_command(workdir, policy, episodes, seed_set)
+  if not path.exists():
+    raise FileNotFoundError(f"no final evaluation {path}: write it with `{command}`")
+  try:
+    doc = json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise ValueError(f"{path} is corrupt ({e}); write it again with `{command}`") from None
+  got = (doc.get("policy"), doc.get("episodes"), doc.get("seed_set"))
+  if got != (policy, episodes, seed_set):
+    raise ValueError(f"{path} holds a {got[0]} evaluation of {got[1]} episodes on the {got[2]} seeds, not what its "
+                     f"name says; write it again with `{command}`")
+  results = doc.get("results", {})
+  absent = [s for s in seeds if str(s) not in results]
+  if absent:
+    raise ValueError(f"{path} has no seed(s) {absent} (it holds {sorted(int(s) for s in results)}); "
+                     f"complete it with `{command}`")
+  finals, missing = {}, {}
+  for s in seeds:
+    r = results[str(s)]
+    if len(r["returns"]) != episodes:
+      raise ValueError(f"{path}: seed {s} has {len(r['returns'])} returns, not {episodes}; write it again with "
+                       f"`{command}`")
+    if r.get("env_steps") is not None and r["env_steps"] < total:
+      missing[s] = f"unfinished, final params at env step {r['env_steps']} of {total} ({path.name})"
+      continue
+    finals[s] = float(np.mean(r["returns"]))
+  return finals, missing, {"name": name, "policy": policy, "episodes": episodes, "seed_set": seed_set,
+                           "path": str(path)}
+
+
+def load_variant(workdir: Path, seeds=None, returns: str = LAST_EVAL) -> dict:
+  """Final returns and curves of one variant's seeds; lists the missing ones and why.
+
+  `returns`: 'last_eval' (each seed's last KEY) or 'final_eval:<name>' (module docstring); the
+  curves are the in-training KEY either way.
+  """
+  name = parse_returns(returns)
   config = _json(workdir / "config.json") or {}
   summary = _json(workdir / "summary.json") or {}
   seeds_file = _json(workdir / "seeds.json") or {}
@@ -57,6 +137,10 @@ def load_variant(workdir: Path, seeds=None) -> dict:
   finals, curves, missing = {}, {}, {}
   for s in expected:
     recs = [r for r in layout.read_metrics(workdir, s) if KEY in r]
+    if name is not None:  # the returns are the final evaluation's; the curves, where there are some, the log's
+      if recs:
+        curves[s] = (np.array([r["step"] for r in recs]), np.array([float(r[KEY]) for r in recs]))
+      continue
     if not recs:
       missing[s] = "no evaluation"
       continue
@@ -65,10 +149,43 @@ def load_variant(workdir: Path, seeds=None) -> dict:
       continue
     finals[s] = float(recs[-1][KEY])
     curves[s] = (np.array([r["step"] for r in recs]), np.array([float(r[KEY]) for r in recs]))
+  source = None
+  if name is not None:
+    finals, missing, source = load_final_eval(workdir, name, expected, total)
+    curves = {s: c for s, c in curves.items() if s in finals}
   return {"name": workdir.name, "env_name": config.get("env_name"), "expected": expected, "finals": finals,
           "curves": curves, "missing": missing, "wall_s": summary.get("wall_s"), "total_steps": total,
           "seed_exec": summary.get("seed_exec"), "backend": summary.get("backend"),
-          "eval_episodes": config.get("eval", {}).get("episodes")}
+          "eval_episodes": config.get("eval", {}).get("episodes"),
+          "returns": LAST_EVAL if name is None else f"{FINAL_EVAL}:{name}", "final_eval": source}
+
+
+_EXTRA_ROW = re.compile(r"(?P<variant>[^:=]+):(?P<name>[^:=]+)(?:=(?P<label>.+))?")
+
+
+def parse_extra_rows(specs: Optional[Sequence[str]]) -> list[tuple[str, str, str]]:
+  """(row id '<variant>:<name>', variant, label or '') of each `<variant>:<policy>_<episodes>[=<label>]`."""
+  rows = []
+  for spec in specs or ():
+    m = _EXTRA_ROW.fullmatch(spec.strip())
+    if not m:
+      raise ValueError(f"--extra_rows entry {spec!r}: expected <variant>:<policy>_<episodes>[=<label>], e.g. "
+                       f"joint:sample_100=LFA (sampled policy)")
+    variant, name = m["variant"].strip(), m["name"].strip()
+    _evaluate().parse_final_eval_name(name)
+    row = f"{variant}:{name}"
+    if row in [r for r, _, _ in rows]:
+      raise ValueError(f"--extra_rows names {row} twice")
+    rows.append((row, variant, (m["label"] or "").strip()))
+  return rows
+
+
+def load_extra_row(root: Path, row: str, variant: str, seeds=None) -> dict:
+  """An extra row: the final evaluation `row` ('<variant>:<name>') of `root/variant`'s seeds, without curves."""
+  if not (root / variant).is_dir():
+    raise ValueError(f"--extra_rows {row}: no variant folder {root / variant}")
+  v = load_variant(root / variant, seeds, f"{FINAL_EVAL}:{row.split(':', 1)[1]}")
+  return dict(v, name=row, curves={}, wall_s=None, extra=variant)
 
 
 def _fmt(x, digits=1):
@@ -103,6 +220,8 @@ def analyse(variants: dict, names=None, reps: int = 50_000) -> list[dict]:
            "iqm_high": hi, "time_h": v["wall_s"] / 3600 if v["wall_s"] else float("nan"),
            "missing": ", ".join(f"{s} ({why})" for s, why in v["missing"].items()),
            "seeds": " ".join(str(s) for s in seeds)}
+    if v.get("returns", LAST_EVAL) != LAST_EVAL:
+      row["returns"] = v["returns"]
     if name != REFERENCE and ref is not None:
       common = [s for s in seeds if s in ref["finals"]]
       t = stats.paired_test([v["finals"][s] for s in common], [ref["finals"][s] for s in common])
@@ -112,19 +231,49 @@ def analyse(variants: dict, names=None, reps: int = 50_000) -> list[dict]:
   return rows
 
 
-def write_markdown(path: Path, table, names, envs, rows, reps: int) -> None:
-  """`envs`: env name -> (root, variants); `rows`: env name -> analyse() rows of `names`."""
+_POLICY_TEXT = {"greedy": "greedy (deterministic) evaluation of its final params (the latest checkpoint)",
+                "sample": "evaluation sampling the policy of its final params (the latest checkpoint)",
+                "random": "evaluation of a uniformly random policy"}
+
+
+def _final_eval_text(source: dict) -> str:
+  """'100-episode greedy (deterministic) evaluation of ... on its report seeds, ...' for a final evaluation."""
+  note = (", disjoint from the checkpoint-selection seeds" if source["seed_set"] == "report"
+          else ", the checkpoint-selection seeds")
+  return f"{source['episodes']}-episode {_POLICY_TEXT[source['policy']]} on its '{source['seed_set']}' seeds{note}"
+
+
+def _returns_text(envs, names) -> str:
+  """The sentence saying where the per-seed returns of the rows `names` come from."""
+  variants = [v for _, vs in envs.values() for n, v in vs.items() if n in names and not v.get("extra")]
+  sources = {v["returns"]: v["final_eval"] for v in variants}
+  if set(sources) == {LAST_EVAL}:
+    episodes = sorted({str(v["eval_episodes"]) for _, vs in envs.values() for v in vs.values()})
+    return (f"Final evaluation return per seed: its last `{KEY}`, "
+            f"{'/'.join(episodes)}-episode deterministic evaluation at train.total_steps.")
+  texts = [f"the mean return of its {_final_eval_text(src)} (`<variant>/final_eval/{src['name']}.json`, "
+           f"bin/evaluate.py --all_seeds)" if src else f"its last `{KEY}`" for src in sources.values()]
+  return f"Final evaluation return per seed: {'; '.join(texts)}, not the in-training `{KEY}`."
+
+
+def write_markdown(path: Path, table, names, envs, rows, reps: int, labels: Optional[dict] = None) -> None:
+  """`envs`: env name -> (root, variants); `rows`: env name -> analyse() rows of `names`; `labels`: extra rows'."""
   _, title, paper, label, _, display = table
+  display = {**display, **(labels or {})}
   name_of = lambda v: display.get(v, v)  # noqa: E731
   env_list = list(envs)
   ref_name = name_of(REFERENCE)
-  episodes = sorted({str(v["eval_episodes"]) for _, variants in envs.values() for v in variants.values()})
   roots = ", ".join(f"`{root}`" for root, _ in envs.values())
   lines = [f"# {title} on {', '.join(ENV_NAMES.get(e, e) for e in env_list)} (paper {paper})", "",
-           f"Source: {roots} (bin/ablate.py). Final evaluation return per seed: its last `{KEY}`, "
-           f"{'/'.join(episodes)}-episode deterministic evaluation at train.total_steps. Mean ± std (ddof=1) over seeds. "
+           f"Source: {roots} (bin/ablate.py). {_returns_text(envs, names)} Mean ± std (ddof=1) over seeds. "
            f"Time: wall-clock of the row's run, all its seeds in one process"
            f"{', summed over the environments' if len(env_list) > 1 else ''}.", ""]
+  extra = {n: v for _, vs in envs.values() for n, v in vs.items() if n in names and v.get("extra")}
+  if extra:
+    lines += ["Extra rows, other policies of a variant, compared against joint like the others (paired by training "
+              "seed, counted in the Bonferroni correction): " + "; ".join(
+                  f"{name_of(n)}: {v['extra']}'s {_final_eval_text(v['final_eval'])} "
+                  f"(`{v['extra']}/final_eval/{v['final_eval']['name']}.json`)" for n, v in extra.items()) + ".", ""]
   missing = [r for e in env_list for r in rows[e] if r["missing"]]
   if missing:
     lines += ["**Missing seeds — these rows are over the seeds present only:**", ""]
@@ -174,10 +323,13 @@ def write_markdown(path: Path, table, names, envs, rows, reps: int) -> None:
                    ", ".join(f"seed {s}: {v['finals'][s]:.1f}" for s in sorted(v["finals"])))
     lines += ["", "Runs: " + "; ".join(
         f"{name_of(r['variant'])}: {variants[r['variant']]['total_steps']} steps per seed, seed_exec "
-        f"{variants[r['variant']]['seed_exec']} on {variants[r['variant']]['backend']}" for r in rows[e]), ""]
+        f"{variants[r['variant']]['seed_exec']} on {variants[r['variant']]['backend']}" for r in rows[e]
+        if not variants[r["variant"]].get("extra")), ""]
     if REFERENCE not in variants:
       lines += [f"No `{REFERENCE}` row in `{root}`: no tests against it.", ""]
-  lines += [f"Learning curves: `{path.with_suffix('.png').name}` (mean over seeds with a 95% t band)."]
+  in_training = any(v.get("returns", LAST_EVAL) != LAST_EVAL for _, vs in envs.values() for v in vs.values())
+  lines += [f"Learning curves: `{path.with_suffix('.png').name}` ("
+            + (f"the in-training `{KEY}`, " if in_training else "") + "mean over seeds with a 95% t band)."]
   path.write_text("\n".join(lines) + "\n")
 
 
@@ -187,11 +339,13 @@ CSV_FIELDS = ("env", "variant", "n", "n_expected", "mean", "std", "ci_low", "ci_
 
 
 def write_csv(path: Path, rows) -> None:
+  """One line per row; a `returns` column (the source of each row's returns) when one is not the last eval."""
+  fields = CSV_FIELDS + (("returns",) if any("returns" in r for r in rows) else ())
   with open(path, "w", newline="") as f:
-    w = csv.DictWriter(f, CSV_FIELDS)
+    w = csv.DictWriter(f, fields)
     w.writeheader()
     for r in rows:
-      w.writerow({k: r.get(k, "") for k in CSV_FIELDS})
+      w.writerow({k: r.get(k, "") for k in fields})
 
 
 def plot_curves(path: Path, table, names, envs) -> None:
@@ -220,32 +374,53 @@ def plot_curves(path: Path, table, names, envs) -> None:
   plt.close(fig)
 
 
-def table_names(table, present) -> list[str]:
-  """The rows of `table` among the variant names `present`; unknown names go to the ablations table."""
+def extra_table(variant: str) -> str:
+  """The table of an extra row of `variant`: the baselines table for joint and the baselines, else the ablations."""
+  return "baselines" if variant == REFERENCE or variant in BASELINES else "ablations"
+
+
+def table_names(table, present, extra: Optional[dict] = None) -> list[str]:
+  """The rows of `table` among the variant names `present`; unknown names go to the ablations table.
+
+  `extra`: extra row id -> its variant; they follow the variants of their table (`extra_table`), in order.
+  """
   key, _, _, _, order, _ = table
   known = {n for t in TABLES for n in t[4]}
-  mine = [n for n in present if n in order or (key == "ablations" and n not in known)]
-  return _ordered(mine, order) if any(n != REFERENCE for n in mine) else []
+  mine = _ordered([n for n in present if n in order or (key == "ablations" and n not in known)], order)
+  mine += [row for row, variant in (extra or {}).items() if extra_table(variant) == key]
+  return mine if any(n != REFERENCE for n in mine) else []
 
 
 def write_report(roots: Sequence, out=None, variants: Optional[Sequence[str]] = None,
-                 seeds: Optional[Sequence[int]] = None, allow_missing: bool = False, reps: int = 50_000) -> int:
+                 seeds: Optional[Sequence[int]] = None, allow_missing: bool = False, reps: int = 50_000,
+                 returns: str = LAST_EVAL, extra_rows: Optional[Sequence[str]] = None) -> int:
   """Tables 4 and 5 of the ablation folders `roots` (one per environment) as .md, .csv and .png under `out`.
 
   `out` defaults to results/<env> (one root only); `variants` to every variant folder (with
-  seeds.json) of each root, `seeds` to each variant's seeds.json. A mistake in the arguments
-  raises ValueError. Missing seeds without `allow_missing`: names them on stderr and returns 1
-  (writing nothing); otherwise returns 0.
+  seeds.json) of each root, `seeds` to each variant's seeds.json. `returns`: where each seed's
+  return comes from, 'last_eval' or 'final_eval:<policy>_<episodes>'; `extra_rows`: other
+  policies of a variant as rows, '<variant>:<policy>_<episodes>[=<label>]' (module docstring;
+  they need final_eval returns). A mistake in the arguments, or a final evaluation not written
+  yet, raises ValueError or FileNotFoundError. Missing seeds without `allow_missing`: names them
+  on stderr and returns 1 (writing nothing); otherwise returns 0.
   """
   if not roots:
     raise ValueError("give at least one ablation folder (bin/ablate.py --workdir)")
+  name = parse_returns(returns)
+  extra = parse_extra_rows(extra_rows)
+  if extra and name is None:
+    raise ValueError(f"--extra_rows are final evaluations; compare them with final evaluations of the variants: "
+                     f"pass --returns {FINAL_EVAL}:<policy>_<episodes> (e.g. {FINAL_EVAL}:greedy_100), not a "
+                     f"{KEY} of the in-training evaluation")
+  labels = {row: label for row, _, label in extra if label}
   envs = {}
   for root in map(Path, roots):
     names = list(variants) if variants else sorted(d.name for d in root.iterdir()
                                                    if (d / "seeds.json").exists()) if root.exists() else []
     if not names:
       raise ValueError(f"no variant folders (with seeds.json) in {root}")
-    loaded = {n: load_variant(root / n, seeds) for n in names}
+    loaded = {n: load_variant(root / n, seeds, returns) for n in names}
+    loaded.update({row: load_extra_row(root, row, variant, seeds) for row, variant, _ in extra})
     env_names = {v["env_name"] for v in loaded.values()}
     if len(env_names) != 1:
       raise ValueError(f"the variants in {root} are of different environments {sorted(map(str, env_names))}; "
@@ -267,15 +442,16 @@ def write_report(roots: Sequence, out=None, variants: Optional[Sequence[str]] = 
     raise ValueError("several environments need --out (one folder for the joint tables)")
   out = Path(out) if out else Path("results") / str(next(iter(envs)))
   out.mkdir(parents=True, exist_ok=True)
-  present = list(dict.fromkeys(n for _, vs in envs.values() for n in vs))
+  extra_of = {row: variant for row, variant, _ in extra}
+  present = list(dict.fromkeys(n for _, vs in envs.values() for n in vs if n not in extra_of))
   written = []
   for table in TABLES:
-    names = table_names(table, present)
+    names = table_names(table, present, extra_of)
     if not names:
       continue
     rows = {e: analyse(vs, names, reps=reps) for e, (_, vs) in envs.items()}
     stem = out / table[0]
-    write_markdown(stem.with_suffix(".md"), table, names, envs, rows, reps)
+    write_markdown(stem.with_suffix(".md"), table, names, envs, rows, reps, labels)
     write_csv(stem.with_suffix(".csv"), [r for e in envs for r in rows[e]])
     plot_curves(stem.with_suffix(".png"), table, names, envs)
     written += [stem.with_suffix(x) for x in (".md", ".csv", ".png")]

@@ -8,12 +8,18 @@ which the in-training evaluations chose the best checkpoint; the printed line an
 (seed_set, seeds) say which set was used. Frame-stack baselines (config algo ppo_stack,
 sac_stack) evaluate through `evaluate_baseline`: greedy policy, no video.
 
+`evaluate_all_seeds` (bin/evaluate.py --all_seeds) evaluates every seed of a workdir with its
+final params (the latest checkpoint, not the best), each on its own episode seeds, and writes
+one file per policy, `<workdir>/final_eval/<policy>_<episodes>.json` (`final_eval_path`), which
+`lfa_jax.analysis.report` (bin/report.py --returns final_eval:<policy>_<episodes>) reads.
+
 The episode loop itself is `lfa_jax.run.evaluation`.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -24,6 +30,9 @@ from lfa_jax.run import export
 
 SEED_SETS = ("report", "select")
 POLICIES = (*export.POLICIES, "random")
+# Per-seed final evaluations of a workdir: <workdir>/final_eval/<name>.json, one file per policy, episodes and seed set.
+FINAL_EVAL_DIR = "final_eval"
+_FINAL_EVAL_NAME = re.compile(r"(?P<policy>[a-z]+)_(?P<episodes>[0-9]+)(?:_(?P<seed_set>[a-z]+))?")
 
 
 def check_request(episodes: int, max_steps: int, seeds: Optional[Sequence[int]]) -> None:
@@ -90,19 +99,30 @@ def _evaluate_baseline(workdir: str, algo: str, step, episodes, seeds, seed_set,
 def evaluate_workdir(workdir: str, step: Optional[int] = None, episodes: int = 10,
                      seeds: Optional[Sequence[int]] = None, seed_set: str = "report", policy: str = "greedy",
                      out: Optional[str] = None, video: Optional[str] = None, max_steps: int = 100_000,
-                     seed_index: Optional[int] = None) -> dict:
+                     seed_index: Optional[int] = None, all_seeds: bool = False) -> dict:
   """Evaluates the agent saved in `workdir` (module docstring), prints one line and writes `out` as JSON.
 
   `step`: the checkpoint (default: the best by eval return, else the latest). `seeds`: explicit
   episode seeds, overriding `episodes` and `seed_set`. `policy`: 'greedy' (the mode), 'sample', or
   'random' (a uniformly random policy on the same env and seeds: the floor to read the agent against).
   `video`: an mp4 of episode 0 (frame | reconstruction | predicted next frame; LFA only).
+  `all_seeds`: every seed's final params instead (`evaluate_all_seeds`, which writes its file there
+  or to `out`); it takes none of `step`, `seed_index`, `video`, `seeds`.
   Returns the summary; a mistake in the arguments or an unusable workdir raises ValueError or
   CheckpointError.
   """
   check_request(episodes, max_steps, seeds)
   if seed_set not in SEED_SETS:
     raise ValueError(f"--seed_set must be one of {SEED_SETS}, got {seed_set!r}")
+  if all_seeds:
+    given = {"--step": step, "--seed_index": seed_index, "--video": video, "--seeds": seeds}
+    clash = [name for name, value in given.items() if value is not None]
+    if clash:
+      raise ValueError(f"--all_seeds cannot be combined with {', '.join(clash)}: it evaluates every seed of the "
+                       f"workdir with its final params (the latest checkpoint), each on its own --episodes episode "
+                       f"seeds of --seed_set, and writes no video. Drop {', '.join(clash)}, or drop --all_seeds to "
+                       f"evaluate one seed (--seed_index i).")
+    return evaluate_all_seeds(workdir, episodes, policy, seed_set, max_steps, out)
   seeds = list(seeds) if seeds else None
   algo = saved_algo(workdir)
   if policy == "random":
@@ -156,8 +176,12 @@ def evaluate_baseline(workdir, seeds: Optional[Sequence[int]] = None, episodes: 
 
 
 def evaluate_random(workdir, episodes: int = 10, seeds: Optional[Sequence[int]] = None, seed_set: str = "report",
-                    max_steps: int = 100_000, seed_index: Optional[int] = None) -> dict:
-  """A uniformly random policy on the env and evaluation seeds of a workdir's run (no params are loaded)."""
+                    max_steps: int = 100_000, seed_index: Optional[int] = None, echo: bool = True) -> dict:
+  """A uniformly random policy on the env and evaluation seeds of a workdir's run (no params are loaded).
+
+  The episode seeds are those the agent of that seed is evaluated on (`episodes` of `seed_set`,
+  from the seed's config); `echo`: print the one-line summary.
+  """
   from lfa_jax import envs as envs_lib
   from lfa_jax.run import evaluation
   from lfa_jax.nets import networks as nets
@@ -174,6 +198,164 @@ def evaluate_random(workdir, episodes: int = 10, seeds: Optional[Sequence[int]] 
              "seeds": [int(s) for s in seeds], "returns": [float(r) for r in returns], "mean": float(np.mean(returns)),
              "std": float(np.std(returns)), "min": float(np.min(returns)), "max": float(np.max(returns)),
              "episodes": len(seeds)}
-  print(f"{config.env_name} (random policy): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
-        f"{len(seeds)} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; {seed_text(summary)})")
+  if echo:
+    print(f"{config.env_name} (random policy): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
+          f"{len(seeds)} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; {seed_text(summary)})")
   return summary
+
+
+# ----------------------------------------------------------------------------- every seed's final params
+
+
+def final_eval_name(policy: str, episodes: int, seed_set: str = "report") -> str:
+  """'greedy_100' and the like: the name of a final evaluation (its file's stem; `seed_set` other than report suffixed)."""
+  return f"{policy}_{int(episodes)}" + ("" if seed_set == "report" else f"_{seed_set}")
+
+
+def parse_final_eval_name(name: str) -> tuple[str, int, str]:
+  """(policy, episodes, seed_set) of a `final_eval_name`; ValueError for another text."""
+  m = _FINAL_EVAL_NAME.fullmatch(str(name))
+  if (not m or m["policy"] not in POLICIES or int(m["episodes"]) < 1
+      or (m["seed_set"] is not None and m["seed_set"] not in SEED_SETS[1:])
+      or final_eval_name(m["policy"], int(m["episodes"]), m["seed_set"] or "report") != name):
+    raise ValueError(f"{name!r} is not a final evaluation name: expected <policy>_<episodes> with policy one of "
+                     f"{POLICIES} (e.g. greedy_100), or <policy>_<episodes>_select for the 'select' seeds")
+  return m["policy"], int(m["episodes"]), m["seed_set"] or "report"
+
+
+def final_eval_path(workdir, policy: str, episodes: int, seed_set: str = "report") -> Path:
+  """<workdir>/final_eval/<policy>_<episodes>.json: where `evaluate_all_seeds` writes by default."""
+  return Path(workdir) / FINAL_EVAL_DIR / f"{final_eval_name(policy, episodes, seed_set)}.json"
+
+
+def final_eval_command(workdir, policy: str, episodes: int, seed_set: str = "report") -> str:
+  """The bin/evaluate.py command that writes `final_eval_path(workdir, policy, episodes, seed_set)`."""
+  return (f"python bin/evaluate.py --workdir {workdir} --all_seeds --policy {policy} --episodes {int(episodes)}"
+          + ("" if seed_set == "report" else f" --seed_set {seed_set}"))
+
+
+def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
+  """(number, env steps) of the latest finished checkpoint holding `seed`: its final params, not the best."""
+  import orbax.checkpoint as ocp
+  from lfa_jax.run import layout
+  root, _ = layout.checkpoint_root(workdir, seed)
+  checkpointer = ckpt_lib.Checkpointer(root, create=False)
+  try:
+    step = checkpointer.latest_step()
+    if step is None:
+      raise ckpt_lib.CheckpointError(f"no finished checkpoint in {checkpointer.directory} (seed {seed})")
+    host = checkpointer.manager.restore(step, args=ocp.args.Composite(host=ocp.args.JsonRestore()))["host"]
+  finally:
+    checkpointer.close()
+  return int(step), int(host["env_steps"])
+
+
+def _episode_seeds(workdir, seed: int, seed_set: str, episodes: int) -> list[int]:
+  """The evaluation seeds of training seed `seed` (those every policy of it is evaluated on)."""
+  from lfa_jax.run import evaluation
+  from lfa_jax.run import layout
+  from lfa_jax.run import seeds as seeds_lib
+  try:
+    root, _ = layout.checkpoint_root(workdir, seed)
+  except ckpt_lib.CheckpointError:  # a random policy needs no checkpoint
+    root = Path(workdir)
+  return evaluation.env_seeds(seeds_lib.seed_config(ckpt_lib.load_config(root), seed), seed_set, episodes)
+
+
+def _earlier_results(path: Path, head: dict) -> dict:
+  """The per-seed results of an earlier file at `path` written with the same policy, episodes, seed set and cap."""
+  try:
+    old = json.loads(path.read_text())
+  except (OSError, json.JSONDecodeError):
+    return {}
+  same = all(old.get(k) == head[k] for k in ("policy", "episodes", "seed_set", "max_steps", "algo"))
+  return dict(old.get("results", {})) if same else {}
+
+
+def _seed_line(seed: int, r: dict, seed_set: str, note: str = "") -> str:
+  where = ("no params" if r["checkpoint_step"] is None
+           else f"checkpoint {r['checkpoint_step']} at env step {r['env_steps']}")
+  span = seed_text({"seeds": r["episode_seeds"], "seed_set": seed_set})
+  return (f"seed {seed}: return {r['mean']:.1f} +- {r['std']:.1f} over {len(r['returns'])} episodes "
+          f"(min {min(r['returns']):.1f}, max {max(r['returns']):.1f}; {where}; {span}){note}")
+
+
+def evaluate_all_seeds(workdir, episodes: int = 100, policy: str = "greedy", seed_set: str = "report",
+                       max_steps: int = 100_000, out=None) -> dict:
+  """Every seed of `workdir` (LFA or a baseline; one seed or several) with its final params, written as JSON.
+
+  Each training seed s is evaluated with the params of the latest checkpoint (not the best by
+  evaluation return) on its own `episodes` seeds of `seed_set` (those `evaluate_workdir(...,
+  seed_index=i)` uses), acting by `policy`: 'greedy', 'sample' (LFA only) or 'random' (a
+  uniformly random policy on the same episode seeds; no params). Prints one line per seed and a
+  summary line; writes `out` (default `final_eval_path(workdir, policy, episodes, seed_set)`)
+  atomically after each seed, so an interrupted run leaves the seeds done ("complete": false).
+  Run again, it keeps the seeds of an earlier file with the same policy, episodes, seed set,
+  step cap, checkpoint and episode seeds (the evaluation is deterministic), and evaluates the
+  rest. Returns what it wrote:
+
+    policy, episodes, seed_set, max_steps, env, algo, workdir, seeds (training seeds),
+    complete, checkpoint_steps {seed: checkpoint number, null for random},
+    results {seed: {checkpoint_step, env_steps, source, episode_seeds, returns, mean, std}},
+    mean / std (ddof=1; null for one seed) of the per-seed means.
+  """
+  from lfa_jax.run import layout
+  check_request(episodes, max_steps, None)
+  if seed_set not in SEED_SETS:
+    raise ValueError(f"--seed_set must be one of {SEED_SETS}, got {seed_set!r}")
+  if policy not in POLICIES:
+    raise ValueError(f"--policy must be one of {POLICIES}, got {policy!r}")
+  if not Path(workdir).exists():
+    raise FileNotFoundError(f"{workdir} does not exist; pass a training workdir")
+  config = ckpt_lib.load_config_dict(workdir)
+  algo = ckpt_lib.saved_algo(config)
+  if algo != "lfa" and policy == "sample":
+    raise ValueError("--policy sample is for LFA agents; the baselines evaluate their greedy policy (or random)")
+  seeds = layout.read_seeds(workdir)
+  path = Path(out) if out else final_eval_path(workdir, policy, episodes, seed_set)
+  head = {"policy": policy, "episodes": int(episodes), "seed_set": seed_set, "max_steps": int(max_steps),
+          "env": config.get("env_name"), "algo": algo, "workdir": str(workdir), "seeds": seeds,
+          "checkpoint": "none (random policy)" if policy == "random" else "latest (final params, not the best)"}
+  earlier = _earlier_results(path, head) if path.exists() else {}
+  results = {}
+
+  def write():
+    means = [results[str(s)]["mean"] for s in seeds if str(s) in results]
+    doc = dict(head, complete=len(results) == len(seeds),
+               checkpoint_steps={str(s): results[str(s)]["checkpoint_step"] for s in seeds if str(s) in results},
+               results={str(s): results[str(s)] for s in seeds if str(s) in results},
+               mean=float(np.mean(means)) if means else None,
+               std=float(np.std(means, ddof=1)) if len(means) > 1 else None)
+    ckpt_lib.write_json_atomic(path, doc)
+    return doc
+
+  for index, seed in enumerate(seeds):
+    step, env_steps = (None, None) if policy == "random" else _final_checkpoint(workdir, seed)
+    episode_seeds = _episode_seeds(workdir, seed, seed_set, episodes)
+    kept = earlier.get(str(seed))
+    if (kept and kept.get("checkpoint_step") == step and kept.get("env_steps") == env_steps
+        and kept.get("episode_seeds") == episode_seeds):
+      results[str(seed)] = kept
+      print(_seed_line(seed, kept, seed_set, f"; kept from {path}"), flush=True)
+      continue
+    if policy == "random":
+      summary = evaluate_random(workdir, episodes, None, seed_set, max_steps, index, echo=False)
+    elif algo != "lfa":
+      summary = evaluate_baseline(workdir, None, episodes, step, max_steps, seed_set, seed_index=index)
+    else:
+      agent = load_agent(workdir, step, index)
+      summary = agent.evaluate(agent.eval_seeds(episodes, seed_set), max_steps=max_steps, seed_set=seed_set,
+                               policy=policy)
+    if summary["seeds"] != episode_seeds:  # the evaluators and _episode_seeds read the same config
+      raise RuntimeError(f"seed {seed}: evaluated on {summary['seeds'][:3]}..., expected {episode_seeds[:3]}...")
+    results[str(seed)] = {"checkpoint_step": step, "env_steps": env_steps, "source": summary["source"],
+                          "episode_seeds": summary["seeds"], "returns": summary["returns"],
+                          "mean": summary["mean"], "std": summary["std"]}
+    write()
+    print(_seed_line(seed, results[str(seed)], seed_set), flush=True)
+  doc = write()
+  spread = f" +- {doc['std']:.1f} (std over seeds)" if doc["std"] is not None else ""
+  print(f"{doc['env']} ({algo}, {policy} policy): mean of {len(seeds)} seed means {doc['mean']:.1f}{spread}, "
+        f"{episodes} {seed_set} episodes each, "
+        f"{'no params' if policy == 'random' else 'final params (latest checkpoint)'}; wrote {path}", flush=True)
+  return doc

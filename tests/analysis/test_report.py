@@ -198,3 +198,150 @@ def test_report_puts_one_column_per_environment(tmp_path):
                                                       ("carracing", "joint"), ("carracing", "ppo_stack")]
   assert not (tmp_path / "out" / "ablations.md").exists()  # no LFA variant besides joint
   assert _report(tmp_path / "tc", tmp_path / "tc", out=tmp_path / "o2") == 2
+
+
+# ----------------------------------------------------------------------------- returns from final evaluations
+
+EPISODES = 4
+FINAL = f"greedy_{EPISODES}"
+
+
+def _fake_final_eval(wd: Path, name: str, means: dict, env_steps=2000, spread=5.0) -> dict:
+  """<wd>/final_eval/<name>.json as bin/evaluate.py --all_seeds writes it: per training seed, episodes around `means`.
+
+  Returns {seed: per-episode returns}."""
+  from lfa_jax.run import evaluate
+  policy, episodes, seed_set = evaluate.parse_final_eval_name(name)
+  offsets = np.linspace(-spread, spread, episodes)
+  returns = {s: (m + offsets * (1 + (s % 7))).tolist() for s, m in means.items()}
+  random = policy == "random"
+  doc = {"policy": policy, "episodes": episodes, "seed_set": seed_set, "max_steps": 100_000, "seeds": list(means),
+         "complete": True, "checkpoint_steps": {str(s): None if random else 3 for s in means},
+         "results": {str(s): {"checkpoint_step": None if random else 3, "env_steps": None if random else env_steps,
+                              "source": "fake", "episode_seeds": [s * 1000 + 500_000 + j for j in range(episodes)],
+                              "returns": r, "mean": float(np.mean(r)), "std": float(np.std(r))}
+                     for s, r in returns.items()}}
+  (wd / "final_eval").mkdir(exist_ok=True)
+  (wd / "final_eval" / f"{name}.json").write_text(json.dumps(doc))
+  return returns
+
+
+def _final_eval_ablation(root: Path, total=2000):
+  """joint and ppo_stack (its seeds.json in another order) with last evals unlike their final evaluations, and
+  joint's sampled and random policies: the per-seed returns of each file, {row: [seed means in SEEDS order]}."""
+  C = A - np.array([300.0, 250.0, 320.0, 280.0, 310.0])
+  _fake_ablation(root, {"joint": dict(zip(SEEDS, A)), "ppo_stack": dict(zip(SEEDS[::-1], C[::-1]))}, total=total)
+  wanted = {"joint": A + 7.0, "ppo_stack": C - 11.0, "joint:sample_4": A - np.array([20.0, 35.0, 15.0, 40.0, 22.0]),
+            "joint:random_4": np.array([100.0, 130.0, 90.0, 115.0, 105.0])}
+  files = {"joint": (root / "joint", FINAL), "ppo_stack": (root / "ppo_stack", FINAL),
+           "joint:sample_4": (root / "joint", "sample_4"), "joint:random_4": (root / "joint", "random_4")}
+  means = {}
+  for row, (wd, name) in files.items():
+    by_seed = dict(zip(SEEDS, wanted[row]))
+    order = SEEDS[::-1] if row == "ppo_stack" else SEEDS  # the file in that variant's seed order
+    returns = _fake_final_eval(wd, name, {s: by_seed[s] for s in order}, total)
+    means[row] = np.array([np.mean(returns[s]) for s in SEEDS])
+  return means
+
+
+EXTRA = ["joint:sample_4=LFA (sampled policy)", "joint:random_4=Uniform random"]
+
+
+def test_report_reads_final_evaluations_and_extra_rows_with_independent_statistics(tmp_path):
+  from scipy import stats as sps
+  means = _final_eval_ablation(tmp_path / "ablate")
+  out = tmp_path / "out"
+  assert _report(tmp_path / "ablate", out=out, reps=500, returns=f"final_eval:{FINAL}", extra_rows=EXTRA) == 0
+  rows = {r["variant"]: r for r in csv.DictReader(open(out / "baselines.csv"))}
+  assert list(rows) == ["joint", "ppo_stack", "joint:sample_4", "joint:random_4"]
+  assert {r["returns"] for r in rows.values()} == {f"final_eval:{FINAL}", "final_eval:sample_4", "final_eval:random_4"}
+  joint = means["joint"]
+  assert float(rows["joint"]["mean"]) == pytest.approx(joint.mean()) and joint.mean() != pytest.approx(A.mean())
+  assert float(rows["joint"]["std"]) == pytest.approx(joint.std(ddof=1))
+  assert float(rows["joint"]["iqm"]) == pytest.approx(np.sort(joint)[1:4].mean())
+  m = 3  # comparisons against joint in this table: ppo_stack and the two extra rows
+  for row in ("ppo_stack", "joint:sample_4", "joint:random_4"):
+    x = means[row]  # paired with joint by training seed (ppo_stack's files list the seeds in another order)
+    res = sps.ttest_rel(x, joint)
+    d = x - joint
+    lo, hi = sps.t.interval(0.95, len(d) - 1, loc=d.mean(), scale=d.std(ddof=1) / np.sqrt(len(d)))
+    r = rows[row]
+    assert int(r["pairs"]) == 5 and float(r["diff"]) == pytest.approx(d.mean())
+    assert float(r["t"]) == pytest.approx(res.statistic) and float(r["p"]) == pytest.approx(res.pvalue)
+    assert float(r["p_bonferroni"]) == pytest.approx(min(1.0, m * res.pvalue))
+    assert (float(r["diff_low"]), float(r["diff_high"])) == pytest.approx((lo, hi))
+    assert float(r["cohens_d"]) == pytest.approx(d.mean() / d.std(ddof=1))
+    assert float(r["mean"]) == pytest.approx(x.mean())
+  md = (out / "baselines.md").read_text()
+  assert ("Final evaluation return per seed: the mean return of its 4-episode greedy (deterministic) evaluation of "
+          "its final params (the latest checkpoint) on its 'report' seeds, disjoint from the checkpoint-selection "
+          f"seeds (`<variant>/final_eval/{FINAL}.json`, bin/evaluate.py --all_seeds)") in md
+  assert "its last `eval/return_mean`" not in md and "in-training `eval/return_mean`" in md
+  assert f"| LFA (sampled policy) | {means['joint:sample_4'].mean():.1f} ± " in md
+  assert "| Uniform random | 5 |" in md and "Bonferroni-corrected for the 3 comparison(s)" in md
+  assert "Uniform random: joint's 4-episode evaluation of a uniformly random policy" in md
+  assert not (out / "ablations.md").exists()  # no LFA variant besides joint: the extra rows of joint are Table 5's
+
+
+def test_report_final_evaluation_errors_name_the_command(tmp_path, capsys):
+  root = tmp_path / "ablate"
+  _final_eval_ablation(root)
+  returns = f"final_eval:{FINAL}"
+  command = f"python bin/evaluate.py --workdir {root / 'ppo_stack'} --all_seeds --policy greedy --episodes 4"
+  path = root / "ppo_stack" / "final_eval" / f"{FINAL}.json"
+  doc = json.loads(path.read_text())
+  del doc["results"]["456"]
+  path.write_text(json.dumps(doc))
+  assert _report(root, out=tmp_path / "o", reps=100, returns=returns) == 2
+  err = capsys.readouterr().err
+  assert "has no seed(s) [456]" in err and f"complete it with `{command}`" in err
+  path.unlink()
+  assert _report(root, out=tmp_path / "o", reps=100, returns=returns) == 2
+  assert f"no final evaluation {path}: write it with `{command}`" in capsys.readouterr().err
+  (root / "joint" / "final_eval" / "random_4.json").unlink()
+  assert _report(root, out=tmp_path / "o", reps=100, returns=returns, variants=["joint"], extra_rows=EXTRA) == 2
+  assert ("write it with `python bin/evaluate.py --workdir " + str(root / "joint") +
+          " --all_seeds --policy random --episodes 4`") in capsys.readouterr().err
+  assert not (tmp_path / "o").exists()  # nothing written
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"extra_rows": EXTRA}, "--extra_rows are final evaluations"),
+    ({"returns": "final_eval:best_4"}, "'best_4' is not a final evaluation name"),
+    ({"returns": "last"}, "--returns must be 'last_eval'"),
+    ({"returns": f"final_eval:{FINAL}", "extra_rows": ["joint-sample_4"]}, "expected <variant>:<policy>_<episodes>"),
+    ({"returns": f"final_eval:{FINAL}", "extra_rows": ["nope:sample_4"]}, "no variant folder"),
+    ({"returns": f"final_eval:{FINAL}", "extra_rows": ["joint:sample_4", "joint:sample_4=x"]}, "twice"),
+])
+def test_report_refuses_bad_returns_and_extra_rows(tmp_path, capsys, kwargs, message):
+  _final_eval_ablation(tmp_path / "ablate")
+  assert _report(tmp_path / "ablate", out=tmp_path / "o", reps=100, **kwargs) == 2
+  assert message in capsys.readouterr().err
+
+
+def test_report_final_evaluation_of_unfinished_params_is_a_missing_seed(tmp_path, capsys):
+  root = tmp_path / "ablate"
+  _final_eval_ablation(root)
+  path = root / "joint" / "final_eval" / f"{FINAL}.json"
+  doc = json.loads(path.read_text())
+  doc["results"]["789"]["env_steps"] = 1000
+  path.write_text(json.dumps(doc))
+  kwargs = {"out": tmp_path / "o", "reps": 100, "returns": f"final_eval:{FINAL}", "extra_rows": EXTRA}
+  assert _report(root, **kwargs) == 1
+  assert "joint: seed 789 unfinished, final params at env step 1000 of 2000" in capsys.readouterr().err
+  assert _report(root, allow_missing=True, **kwargs) == 0
+  rows = {r["variant"]: r for r in csv.DictReader(open(tmp_path / "o" / "baselines.csv"))}
+  assert rows["joint"]["n"] == "4" and rows["ppo_stack"]["pairs"] == "4" and rows["joint:random_4"]["pairs"] == "4"
+
+
+def test_bin_report_passes_returns_and_extra_rows(tmp_path):
+  import subprocess
+  import sys
+  means = _final_eval_ablation(tmp_path / "ablate")
+  root = Path(__file__).resolve().parents[2]
+  done = subprocess.run([sys.executable, str(root / "bin" / "report.py"), str(tmp_path / "ablate"), "--out",
+                         str(tmp_path / "o"), "--reps", "100", "--returns", f"final_eval:{FINAL}",
+                         "--extra_rows", ",".join(EXTRA)], capture_output=True, text=True, timeout=300)
+  assert done.returncode == 0, done.stderr[-2000:]
+  md = (tmp_path / "o" / "baselines.md").read_text()
+  assert f"| LFA (sampled policy) | {means['joint:sample_4'].mean():.1f} ± " in md and "| Uniform random |" in md
