@@ -1,0 +1,28 @@
+#!/bin/bash
+# LFA (joint) against ppo_stack on Take Cover at equal agent steps, 5 seeds each, on the cpu budget:
+# trains both (one workdir per variant under $WORKDIR), evaluates every seed's final params on 100
+# report-seed episodes (greedy for both; sampled and uniformly random for LFA's seeds too), and writes
+# the report with its paired statistics and curves to $OUT.
+#   STEPS=50000 bash scripts/takecover_lfa_vs_ppo.sh runs/tc_vs_ppo results/takecover/vs_ppo_stack
+# VARIANTS=joint or VARIANTS=ppo_stack trains one side only (e.g. one per session); resumable: run it
+# again after an interruption, and a finished variant is not retrained.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+workdir=${1:-runs/tc_vs_ppo}
+out=${2:-results/takecover/vs_ppo_stack}
+steps=${STEPS:-50000}
+variants=${VARIANTS:-joint,ppo_stack}
+python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants "$variants" \
+  --seeds 0,42,123,456,789 --workdir "$workdir" --noprogress \
+  --config.train.total_steps="$steps" --config.eval.every=$((steps / 10))
+for v in ${variants//,/ }; do
+  python bin/evaluate.py --workdir "$workdir/$v" --all_seeds --policy greedy --episodes 100
+  if [[ $v == joint ]]; then
+    python bin/evaluate.py --workdir "$workdir/$v" --all_seeds --policy sample --episodes 100
+    python bin/evaluate.py --workdir "$workdir/$v" --all_seeds --policy random --episodes 100
+  fi
+done
+if [[ -d $workdir/joint && -d $workdir/ppo_stack ]]; then
+  python bin/report.py "$workdir" --out "$out" --returns final_eval:greedy_100 \
+    --extra_rows "joint:sample_100=LFA (sampled policy),joint:random_100=Uniform random"
+fi
