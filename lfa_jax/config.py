@@ -369,10 +369,12 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   (100 epochs over the random data) would take many hours.
 
   * train.total_steps 1M -> 200k: the budget that fits one long background run.
-  * train.pretrain_steps 50k -> 10k and train.pretrain_epochs 100 -> 15: Stage 1 is 585
-    updates, about 10 minutes at ~1 s an update, instead of about 5.5 hours (100 epochs x
-    195 batches). At the 3 epochs used before (117 updates) the VAE had barely left the
-    mean frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300: bin/rep_levers.py).
+  * train.pretrain_steps 50k -> 10k and train.pretrain_epochs 100 -> 20: Stage 1 is 780
+    updates, about 13 to 17 minutes at 1.0 to 1.3 s an update, instead of about 5.5 hours
+    (100 epochs x 195 batches). At the 3 epochs used first (117 updates) the VAE had barely
+    left the mean frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300); at 15
+    epochs (585 updates) Take Cover's held-out gap closed was 0.567, at 20 it is 0.655
+    (bin/rep_levers.py).
   * train.rep_every 100 -> 200: half the representation updates (1,000 over the run
     instead of 2,000), so Stage 2 fits a background run of about an hour.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
@@ -389,7 +391,7 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """
   c.train.total_steps = 200_000
   c.train.pretrain_steps = 10_000
-  c.train.pretrain_epochs = 15
+  c.train.pretrain_epochs = 20
   c.train.rep_every = 200
   c.train.policy_batch = 128
   c.net.compute_dtype = "auto"

@@ -41,6 +41,12 @@ SPECS = {
 }
 
 
+# Values changed on purpose since the presets replaced the files: (old file) -> {field: value now}.
+# The cpu budget's Stage 1 went from 15 to 20 epochs (780 updates) when 585 left Take Cover's
+# held-out gap closed at 0.567 and 780 took it to 0.655 (README: Representation health).
+CHANGED = {name: {"train.pretrain_epochs": 20} for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")}
+
+
 def _flat(d, prefix=""):
   out = {}
   for k, v in d.items():
@@ -58,7 +64,7 @@ def _as_json(config) -> dict:
 def assert_same_as_old(config, name):
   """`config` is old file `name`'s config: equal on every field, except one whose default has changed since
   (then the old file's value no longer says what the preset should be); a field added since is the default."""
-  got, want = _as_json(config), OLD[name]
+  got, want = _as_json(config), dict(OLD[name], **CHANGED.get(name, {}))
   then, now = FIXTURE["default"], _as_json(config_lib.default_config())
   assert set(got) == set(now)
   diff = {k: (got[k], want.get(k, now[k])) for k in got

@@ -16,10 +16,10 @@ def _cpu_config(*overrides):
 def test_estimate_sums_the_takecover_cpu_schedule():
   c = _cpu_config()
   est = plan.estimate(c, TIMINGS)
-  # Stage 1: 10k random steps in chunks of 8 x 256; 15 epochs over 9,992 pairs in batches of 256.
+  # Stage 1: 10k random steps in chunks of 8 x 256; 20 epochs over 9,992 pairs in batches of 256.
   assert est["collect_s"] == pytest.approx(10_000 / 2048 * 1.0)
   assert est["pretrain_batches_per_epoch"] == 39
-  assert est["pretrain_s"] == pytest.approx(15 * 39 * 0.1)
+  assert est["pretrain_s"] == pytest.approx(20 * 39 * 0.1)
   # Stage 2: 93 rollouts take the run from 10,000 to 200,464 steps; one update every 200 steps.
   assert (est["rollouts"], est["rep_updates"]) == (93, 200_464 // 200 - 10_000 // 200)
   assert est["rep_s"] == pytest.approx(952 * 1.0)
