@@ -331,6 +331,17 @@ class Checkpointer:
                             f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}. {fix}")
     return state, dict(restored["host"]), replay
 
+  def restore_host(self, step: int) -> dict:
+    """The host record (counters, env steps, metrics) saved with checkpoint `step`, without its arrays."""
+    if step not in self.all_steps():
+      raise CheckpointError(f"no checkpoint at step {step} in {self.directory}; have {self.all_steps()}")
+    try:
+      restored = self.manager.restore(step, args=ocp.args.Composite(host=ocp.args.JsonRestore()))
+    except Exception as e:  # orbax raises many types for truncated or altered files
+      raise CheckpointError(f"checkpoint {step} ({self.directory / str(step)}) has no readable host record "
+                            f"({type(e).__name__}: {e})") from e
+    return dict(restored["host"])
+
   def restore_intact(self, target_state, with_replay: bool = True):
     """(step, state, host, replay) of the newest checkpoint that restores intact; None without checkpoints.
 

@@ -236,7 +236,6 @@ def final_eval_command(workdir, policy: str, episodes: int, seed_set: str = "rep
 
 def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
   """(number, env steps) of the latest finished checkpoint holding `seed`: its final params, not the best."""
-  import orbax.checkpoint as ocp
   from lfa_jax.run import layout
   root, _ = layout.checkpoint_root(workdir, seed)
   checkpointer = ckpt_lib.Checkpointer(root, create=False)
@@ -244,7 +243,7 @@ def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
     step = checkpointer.latest_step()
     if step is None:
       raise ckpt_lib.CheckpointError(f"no finished checkpoint in {checkpointer.directory} (seed {seed})")
-    host = checkpointer.manager.restore(step, args=ocp.args.Composite(host=ocp.args.JsonRestore()))["host"]
+    host = checkpointer.restore_host(step)
   finally:
     checkpointer.close()
   return int(step), int(host["env_steps"])

@@ -168,3 +168,14 @@ def test_check_writable_reports_a_folder_that_cannot_be_written(tmp_path):
   blocked.write_text("not a folder")
   with pytest.raises(ckpt_lib.CheckpointError, match="is not writable"):
     ckpt_lib.check_writable(blocked / "checkpoints")
+
+
+def test_restore_host_reads_a_checkpoints_host_record_without_its_arrays(tmp_path):
+  ckpt = ckpt_lib.Checkpointer(tmp_path, keep=3)
+  for step in (1, 2):
+    _save(ckpt, step, None)
+  assert ckpt.restore_host(1)["env_steps"] == 1
+  assert ckpt.restore_host(2)["env_steps"] == 2
+  with pytest.raises(ckpt_lib.CheckpointError, match="no checkpoint at step 7"):
+    ckpt.restore_host(7)
+  ckpt.close()
