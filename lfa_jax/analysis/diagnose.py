@@ -59,11 +59,8 @@ def workdir_health(workdir, step: Optional[int] = None, frames: int = 1024, out:
     print(f"  {k:18s} {v if v is None or isinstance(v, int) else round(v, 4)}")
   if ceiling_steps:
     from lfa_jax.analysis import ceiling
-    from lfa_jax.run import export
-    config = export.load_agent(workdir, step).config
-    env_fn = envs_lib.make_env_fn(config)
-    train = health.collect_frames(env_fn, [seeds_lib.train_env_seed(config, i)
-                                           for i in range(int(config.train.num_envs))], ceiling_frames)
+    from lfa_jax.run import checkpoint as ckpt_lib
+    train = training_seed_frames(ckpt_lib.load_config(workdir), ceiling_frames)
     figures["predictor_ceiling"] = ceiling.predictor_ceiling(params, train, held, ceiling_steps,
                                                              agent_ratio=figures["pred_vs_copy"])
     for name, fig in figures["predictor_ceiling"].items():
@@ -85,6 +82,12 @@ def setting(base, spec: str):
   return name, plan.apply_overrides(base.copy_and_resolve_references(), list(filter(None, overrides.split(","))))
 
 
+def training_seed_frames(config, frames: int) -> health.HeldOut:
+  """`frames` random-policy frames of `config`'s envs on its training env seeds (one env per train.num_envs)."""
+  seeds = [seeds_lib.train_env_seed(config, i) for i in range(int(config.train.num_envs))]
+  return health.collect_frames(envs_lib.make_env_fn(config), seeds, frames)
+
+
 def frames_for(config, train_frames: int, held_frames: int, cache: Optional[str] = None):
   """(training frames, held-out frames) of random-policy play in `config`'s envs, from / to the npz `cache`."""
   if cache:
@@ -94,10 +97,9 @@ def frames_for(config, train_frames: int, held_frames: int, cache: Optional[str]
               health.HeldOut(z["ho_obs"], z["ho_actions"], z["ho_successor"]))
     except FileNotFoundError:
       pass
-  env_fn = envs_lib.make_env_fn(config)
-  n = int(config.train.num_envs)
-  train = health.collect_frames(env_fn, [seeds_lib.train_env_seed(config, i) for i in range(n)], train_frames)
-  held = health.collect_frames(env_fn, health.health_seeds(config.seed, n), held_frames)
+  train = training_seed_frames(config, train_frames)
+  held = health.collect_frames(envs_lib.make_env_fn(config), health.health_seeds(config.seed, int(config.train.num_envs)),
+                               held_frames)
   if cache:
     np.savez(cache, tr_obs=train.obs, tr_actions=train.actions, tr_successor=train.successor,
              ho_obs=held.obs, ho_actions=held.actions, ho_successor=held.successor)
