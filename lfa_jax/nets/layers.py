@@ -41,11 +41,15 @@ hands dots to YNNPACK:
   bfloat16 array is float32 in memory. The im2col code therefore moves the
   bfloat16 values as uint16 bits (`lax.bitcast_convert_type`), which XLA leaves
   alone, and bitcasts back right before the dot (1.09x on the step).
-* Weight gradients are computed transposed, dW^T = G^T @ P (G^T is a small
-  transpose of the output gradient; P^T would be a large one), behind an
-  optimization barrier: without it XLA folds the final small transpose back
-  into the dot, which then fails at run time in bfloat16 ("Unsupported element
-  type for DotThunk").
+* Weight gradients in bfloat16 are computed transposed, dW^T = G^T @ P (G^T
+  is a small transpose of the output gradient; P^T would be a large one),
+  behind an optimization barrier: without it XLA folds the final small
+  transpose back into the dot, which then fails at run time in bfloat16
+  ("Unsupported element type for DotThunk"). In float32 the dot library takes
+  the product that contracts the rows of G and P directly, with no transpose:
+  on a CPU without native bf16 (2-core AMD EPYC, AVX2) the canonical form made
+  the float32 weight-gradient dots of the 48x48 layers 2 to 3x slower, and the
+  whole representation update 1.2x slower.
 
 The 'gemm' formulations:
 
@@ -151,6 +155,21 @@ def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
   return lax.dot_general(a, b, (((a.ndim - 1,), (0,)), ((), ())), preferred_element_type=_F32)
 
 
+def _rows_t_mm(a4: jax.Array, b: jax.Array) -> jax.Array:
+  """a^T @ b -> float32, for a4 [B, H, W, A] (a = a4 as [M, A]) and b [M, B]: the weight-gradient product.
+
+  float32: one dot contracting the rows of both operands, which the dot library takes as it is
+  (1.2x on the float32 representation update over the bfloat16 form below, on a 2-core AVX2 EPYC).
+  bfloat16: (a^T) @ b in the canonical form, a^T made row-major by a transpose of the 4-d array
+  and a real reshape, behind an optimization barrier (module docstring).
+  """
+  m = a4.shape[0] * a4.shape[1] * a4.shape[2]
+  if a4.dtype == _F32:
+    return lax.dot_general(a4.reshape(m, -1), b, (((0,), (0,)), ((), ())), preferred_element_type=_F32)
+  at = a4.transpose(3, 0, 1, 2).reshape(a4.shape[3], m)
+  return lax.optimization_barrier(_mm(at, b))
+
+
 def _stack_last(xs):
   """`jnp.concatenate(xs, -1)` for equal-shaped xs, written as a stack on axis -2 (faster on XLA CPU)."""
   y = jnp.stack(xs, axis=-2)
@@ -218,8 +237,7 @@ def _gemm_down_bwd(dtype, res, g):
   cin, cout = k.shape[2:]
   m = b * ho * wo
   g = g.astype(dtype)
-  gt = g.transpose(3, 0, 1, 2).reshape(cout, m)
-  dkt = lax.optimization_barrier(_mm(gt, p.reshape(m, 16 * cin)))  # [Cout, 16Cin]
+  dkt = _rows_t_mm(g, p.reshape(m, 16 * cin))  # [Cout, 16Cin]
   dk = dkt.T.reshape(4, 4, cin, cout)
   # conv_down's input gradient is the ConvTranspose of g with the kernel flipped and in/out swapped.
   dx = _up_apply(g, k[::-1, ::-1].transpose(0, 1, 3, 2))
@@ -241,8 +259,7 @@ def _gemm_up_bwd(dtype, res, g):
   pg = _down_patches(g.astype(dtype))
   kf_t = k[::-1, ::-1].transpose(0, 1, 3, 2).reshape(16 * cout, cin)
   dx = _mm(pg, kf_t)
-  xt = x.transpose(3, 0, 1, 2).reshape(cin, m)
-  dkf = lax.optimization_barrier(_mm(xt, pg.reshape(m, 16 * cout)))  # [Cin, 16Cout]
+  dkf = _rows_t_mm(x, pg.reshape(m, 16 * cout))  # [Cin, 16Cout]
   dk = dkf.reshape(cin, 4, 4, cout).transpose(1, 2, 0, 3)[::-1, ::-1]
   return dx.astype(x_dtype.dtype), dk
 
