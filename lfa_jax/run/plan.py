@@ -14,6 +14,11 @@ expected wall-clock of the training loop's schedule:
            representation updates: one every rep_every env steps (none for fixedrep);
            evaluations: eval.episodes episodes every eval.every steps, at an assumed length.
 
+For `ppo_stack` (PPO on frame stacks, no Stage 1 and no representation updates) it times one
+PPO update of the stack encoder and heads on a rollout of u8 frame stacks and the acting call
+on stacks; a rollout is then its random-policy env steps plus one acting call per step, as the
+ppo_stack agent collects them. `sac_stack` is not covered.
+
 Not included: XLA compiles (tens of seconds once per run), checkpoints, process start-up.
 Timings are medians after a warm-up call; on a shared machine they are noisy.
 """
@@ -80,8 +85,11 @@ def _obs_and_action(config) -> tuple:
 
 def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
   """Times the config's calls on this machine (see the module docstring); `log` gets progress lines."""
-  if config.get("algo", "lfa") != "lfa":
-    raise ValueError(f"the planner plans LFA runs; config.algo is {config.algo!r}")
+  algo = config.get("algo", "lfa")
+  if algo == "ppo_stack":
+    return _measure_ppo_stack(config, repeats, envs, log)
+  if algo != "lfa":
+    raise ValueError(f"the planner plans LFA and ppo_stack runs; config.algo is {algo!r}")
   if config.variant == "rnn_pred":
     raise ValueError("the planner measures the pair variants (joint, nodp, fixedrep); rnn_pred trains on "
                      "sequences and is not covered")
@@ -143,20 +151,76 @@ def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
   return timings
 
 
+def _measure_ppo_stack(config, repeats: int, envs: bool, log) -> Timings:
+  """`measure` for config.algo 'ppo_stack': its PPO update and acting calls; no Stage 1, no rep updates."""
+  from lfa_jax.agents import ppo_stack
+  from lfa_jax.agents import stack
+  config = hardware.resolve_config(config)
+  t = config.train
+  obs_shape = stack.stack_obs_shape(config)
+  _, aspec = _obs_and_action(config)
+  k_init, k_learner = jax.random.split(jax.random.PRNGKey(0))
+  params = ppo_stack.init_params(k_init, ppo_stack.make_spec(obs_shape, aspec, config))
+  update = ppo_stack.make_update(config)
+  box = {"s": ppo_stack.init_state(k_learner, params, config)}
+  rng = np.random.default_rng(0)
+  T, N = int(t.rollout_len), int(t.num_envs)
+  stacks = lambda *shape: rng.integers(0, 256, (*shape, *obs_shape), dtype=np.uint8)
+  ro = learner_lib.Rollout(
+      x=stacks(T, N), actions=_actions(rng, aspec, (T, N)), logp=np.full((T, N), -0.69, np.float32),
+      values=rng.normal(size=(T, N)).astype(np.float32), rewards=np.ones((T, N), np.float32),
+      discounts=np.full((T, N), float(config.loss.gamma), np.float32), last_value=np.zeros(N, np.float32))
+
+  def run():
+    box["s"], m = update(box["s"], ro)
+    jax.block_until_ready(m)
+
+  ppo_s = _median_s(run, repeats)
+  log(f"  ppo_stack update, {T} x {N} rollout of {'x'.join(map(str, obs_shape))} stacks, {t.ppo_epochs} epochs x "
+      f"minibatch {t.minibatch}: {1000 * ppo_s:.1f} ms")
+  params = box["s"].params
+
+  def act_ms(fn, n):
+    obs = stacks(n)
+    return 1000 * _median_s(lambda: jax.block_until_ready(fn(params, obs)), max(repeats, 10))
+
+  key = jax.random.PRNGKey(0)
+  act = act_ms(lambda p, o: ppo_stack.act(p, o, np.float32(t.noise_start), key), N)
+  log(f"  act, batch {N}: {act:.2f} ms")
+  act_eval = act_ms(ppo_stack.act_deterministic, int(config.eval.episodes))
+  log(f"  act (deterministic), batch {config.eval.episodes}: {act_eval:.2f} ms")
+  timings = Timings(0.0, 0.0, 1000 * ppo_s, act, act_eval, machine=config.log.machine,
+                    compute_dtype=config.net.compute_dtype)
+  if envs:
+    try:
+      _measure_envs(config, None, None, timings, repeats)
+      timings.rollout_s = timings.random_chunk_s + T * act / 1000  # env steps, then one acting call per step
+      log(f"  envs: {T * N} random steps {timings.random_chunk_s:.2f} s, env.step {timings.env_step_ms:.3f} ms")
+    except Exception as e:  # no simulator here: plan without env stepping, and say so
+      timings.env_note = f"envs not measured ({type(e).__name__}: {e})"
+      log(f"  {timings.env_note}")
+  else:
+    timings.env_note = "envs not measured (--no_envs)"
+  return timings
+
+
 def _measure_envs(config, learner, params, timings: Timings, repeats: int) -> None:
+  """Random-policy chunks through the Actor; with a `learner`, also a policy rollout of `params`."""
   from lfa_jax.agents import actor as actor_lib
   t = config.train
   env_fn = envs_lib.make_env_fn(config)
   env_fns = [functools.partial(env_fn, seeds_lib.train_env_seed(config, i)) for i in range(t.num_envs)]
   size = int(t.num_envs * t.rollout_len)
-  with actor_lib.Actor(env_fns, learner.act, int(t.rollout_len), num_workers=int(t.env_workers),
-                       seed=int(config.seed), mode="sync", latent_dim=int(config.net.latent_dim),
-                       carry_dim=nets.carry_dim(config)) as actor:
+  with actor_lib.Actor(env_fns, learner.act if learner else None, int(t.rollout_len),
+                       num_workers=int(t.env_workers), seed=int(config.seed), mode="sync",
+                       latent_dim=int(config.net.latent_dim), carry_dim=nets.carry_dim(config)) as actor:
     chunks = [actor.collect_random(size) for _ in range(max(2, repeats + 1))][1:]  # the first starts the envs
     timings.random_chunk_s = float(np.median([float(c.timing.wall_s) for c in chunks]))
     timings.env_step_ms = 1000 * float(np.median([float(c.timing.sim_s) / size for c in chunks]))
     lengths = [n for c in chunks for _, n in c.episodes()]
     timings.random_episode_len = float(np.mean(lengths)) if lengths else None
+    if learner is None:
+      return
     key = jax.random.PRNGKey(0)
     noise = np.float32(t.noise_start)
     walls = [float(actor.collect(params, noise, key).timing.wall_s) for _ in range(max(2, repeats + 1))][1:]
@@ -192,7 +256,8 @@ def estimate(config, timings: Timings, eval_len: Optional[float] = None) -> dict
   steps2 = max(0, int(t.total_steps) - int(t.pretrain_steps))
   rollouts = math.ceil(steps2 / size)
   end = int(t.pretrain_steps) + rollouts * size
-  n_rep = 0 if config.variant == "fixedrep" else end // t.rep_every - t.pretrain_steps // t.rep_every
+  lfa = config.get("algo", "lfa") == "lfa"
+  n_rep = 0 if config.variant == "fixedrep" or not lfa else end // t.rep_every - t.pretrain_steps // t.rep_every
   out.update(rollouts=rollouts, rep_updates=n_rep, stage2_steps=steps2)
   out["act_s"] = rollouts * t.rollout_len * timings.act_ms / 1000
   out["rollout_s"] = rollouts * timings.rollout_s if timings.rollout_s is not None else out["act_s"]

@@ -51,3 +51,19 @@ def test_without_env_timings_rollouts_are_acting_only():
   assert est["eval_s"] == pytest.approx(19 * 500 * 1.0 / 1000)
   assert "envs not measured" in plan.report(_cpu_config(), t, est)
   assert "not estimated" in plan.report(_cpu_config(), t, plan.estimate(_cpu_config(), t))
+
+
+def test_ppo_stack_has_no_stage1_and_no_representation_updates():
+  c = plan.apply_overrides(presets.load_config_file("takecover,cpu,ppo_stack"), [])
+  est = plan.estimate(c, TIMINGS)
+  assert est["stage1_s"] == 0.0 and est["pretrain_s"] == 0.0
+  # Every step of the 200k budget is an RL step: 98 rollouts of 8 x 256 reach 200,704 steps.
+  assert (est["rollouts"], est["rep_updates"], est["rep_s"]) == (98, 0, 0.0)
+  assert est["ppo_s"] == pytest.approx(98 * 0.3)
+  assert est["total_s"] == pytest.approx(est["rollout_s"] + est["ppo_s"] + est["eval_s"])
+
+
+def test_sac_stack_is_refused_with_a_clear_error():
+  c = plan.apply_overrides(presets.load_config_file("takecover,cpu,sac_stack"), [])
+  with pytest.raises(ValueError, match="LFA and ppo_stack"):
+    plan.measure(c, envs=False)
