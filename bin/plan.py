@@ -6,7 +6,9 @@
 
 Measures one pretrain_step, representation_update, ppo_update and acting call at the
 config's sizes, and a random chunk and a policy rollout through the config's envs, then
-sums them over the config's schedule. `bin/bench_learner.py --plan` runs the same
+sums them over the config's schedule. For a ppo_stack config (e.g.
+configs/experiment.py:takecover,cpu,ppo_stack) it measures that baseline's PPO update on frame
+stacks and its acting calls instead. `bin/bench_learner.py --plan` runs the same
 (`lfa_jax.run.bench.print_plan`).
 """
 
