@@ -138,16 +138,28 @@ def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
   log(f"  act (deterministic), batch {config.eval.episodes}: {act_eval:.2f} ms")
   timings = Timings(1000 * pretrain_s, 1000 * rep_s, 1000 * ppo_s, act, act_eval,
                     machine=config.log.machine, compute_dtype=config.net.compute_dtype)
-  if envs:
-    try:
-      _measure_envs(config, learner, params, timings, repeats)
-      log(f"  Actor: {T * N} random steps {timings.random_chunk_s:.2f} s, a policy rollout {timings.rollout_s:.2f} s, "
-          f"env.step {timings.env_step_ms:.3f} ms")
-    except Exception as e:  # no simulator here: plan without env stepping, and say so
-      timings.env_note = f"envs not measured ({type(e).__name__}: {e})"
-      log(f"  {timings.env_note}")
-  else:
+
+  def measure_envs():
+    _measure_envs(config, learner, params, timings, repeats)
+    return (f"  Actor: {T * N} random steps {timings.random_chunk_s:.2f} s, a policy rollout {timings.rollout_s:.2f} s, "
+            f"env.step {timings.env_step_ms:.3f} ms")
+
+  return _with_envs(timings, envs, log, measure_envs)
+
+
+def _with_envs(timings: Timings, envs: bool, log, measure_envs) -> Timings:
+  """`timings` after `measure_envs()` (which fills its env fields and returns a log line), unless `envs` is False.
+
+  A missing simulator is noted in `timings.env_note` and the plan goes on without env stepping.
+  """
+  if not envs:
     timings.env_note = "envs not measured (--no_envs)"
+    return timings
+  try:
+    log(measure_envs())
+  except Exception as e:  # no simulator here: plan without env stepping, and say so
+    timings.env_note = f"envs not measured ({type(e).__name__}: {e})"
+    log(f"  {timings.env_note}")
   return timings
 
 
@@ -191,17 +203,13 @@ def _measure_ppo_stack(config, repeats: int, envs: bool, log) -> Timings:
   log(f"  act (deterministic), batch {config.eval.episodes}: {act_eval:.2f} ms")
   timings = Timings(0.0, 0.0, 1000 * ppo_s, act, act_eval, machine=config.log.machine,
                     compute_dtype=config.net.compute_dtype)
-  if envs:
-    try:
-      _measure_envs(config, None, None, timings, repeats)
-      timings.rollout_s = timings.random_chunk_s + T * act / 1000  # env steps, then one acting call per step
-      log(f"  envs: {T * N} random steps {timings.random_chunk_s:.2f} s, env.step {timings.env_step_ms:.3f} ms")
-    except Exception as e:  # no simulator here: plan without env stepping, and say so
-      timings.env_note = f"envs not measured ({type(e).__name__}: {e})"
-      log(f"  {timings.env_note}")
-  else:
-    timings.env_note = "envs not measured (--no_envs)"
-  return timings
+
+  def measure_envs():
+    _measure_envs(config, None, None, timings, repeats)
+    timings.rollout_s = timings.random_chunk_s + T * act / 1000  # env steps, then one acting call per step
+    return f"  envs: {T * N} random steps {timings.random_chunk_s:.2f} s, env.step {timings.env_step_ms:.3f} ms"
+
+  return _with_envs(timings, envs, log, measure_envs)
 
 
 def _measure_envs(config, learner, params, timings: Timings, repeats: int) -> None:

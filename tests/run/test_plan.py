@@ -67,3 +67,19 @@ def test_sac_stack_is_refused_with_a_clear_error():
   c = plan.apply_overrides(presets.load_config_file("takecover,cpu,sac_stack"), [])
   with pytest.raises(ValueError, match="LFA and ppo_stack"):
     plan.measure(c, envs=False)
+
+
+@pytest.mark.parametrize("spec", ["smoke", "smoke,ppo_stack"])
+def test_measure_times_every_call_on_the_toy_env(spec):
+  """plan.measure on the small toy configs: every timing is filled, and the plan sums them."""
+  c = plan.apply_overrides(presets.load_config_file(spec), [])
+  lines = []
+  t = plan.measure(c, repeats=1, envs=True, log=lines.append)
+  assert t.ppo_ms > 0 and t.act_ms > 0 and t.act_eval_ms > 0
+  assert t.env_note == "" and t.random_chunk_s > 0 and t.rollout_s > 0 and t.env_step_ms > 0
+  lfa = spec == "smoke"
+  assert (t.rep_ms > 0 and t.pretrain_ms > 0) if lfa else (t.rep_ms == 0 and t.pretrain_ms == 0)
+  est = plan.estimate(c, t)
+  assert est["total_s"] > 0 and (est["rep_updates"] > 0) == lfa
+  assert any(("Actor:" if lfa else "envs:") in line for line in lines)
+  assert plan.measure(c, repeats=1, envs=False, log=lines.append).env_note == "envs not measured (--no_envs)"
