@@ -91,10 +91,13 @@ def init_state(key: jax.Array, params: nets.Params, config) -> PPOState:
 
 
 def build(config, obs_shape, action_space) -> PPOState:
-  key = jax.random.PRNGKey(int(config.seed))
-  k_init, k_learner = jax.random.split(key)
-  spec = make_spec(obs_shape, nets.ActionSpec.from_space(action_space), config)
-  return init_state(k_learner, init_params(k_init, spec), config)
+  return build_for_spec(config, obs_shape, nets.ActionSpec.from_space(action_space))
+
+
+def build_for_spec(config, obs_shape, action_spec: nets.ActionSpec) -> PPOState:
+  """`build` from an ActionSpec, without an env's action space."""
+  k_init, k_learner = jax.random.split(jax.random.PRNGKey(int(config.seed)))
+  return init_state(k_learner, init_params(k_init, make_spec(obs_shape, action_spec, config)), config)
 
 
 def stack_ppo_loss(params: nets.Params, batch: losses.PPOBatch, loss_cfg: Mapping[str, Any]):

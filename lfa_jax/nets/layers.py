@@ -49,7 +49,7 @@ hands dots to YNNPACK:
   the product that contracts the rows of G and P directly, with no transpose:
   on a CPU without native bf16 (2-core AMD EPYC, AVX2) the canonical form made
   the float32 weight-gradient dots of the 48x48 layers 2 to 3x slower, and the
-  whole representation update 1.2x slower.
+  whole representation update 1.1x slower.
 
 The 'gemm' formulations:
 
@@ -159,7 +159,7 @@ def _rows_t_mm(a4: jax.Array, b: jax.Array) -> jax.Array:
   """a^T @ b -> float32, for a4 [B, H, W, A] (a = a4 as [M, A]) and b [M, B]: the weight-gradient product.
 
   float32: one dot contracting the rows of both operands, which the dot library takes as it is
-  (1.2x on the float32 representation update over the bfloat16 form below, on a 2-core AVX2 EPYC).
+  (1.1x on the float32 representation update over the bfloat16 form below, on a 2-core AVX2 EPYC).
   bfloat16: (a^T) @ b in the canonical form, a^T made row-major by a transpose of the 4-d array
   and a real reshape, behind an optimization barrier (module docstring).
   """

@@ -171,10 +171,8 @@ def _measure_ppo_stack(config, repeats: int, envs: bool, log) -> Timings:
   t = config.train
   obs_shape = stack.stack_obs_shape(config)
   _, aspec = _obs_and_action(config)
-  k_init, k_learner = jax.random.split(jax.random.PRNGKey(0))
-  params = ppo_stack.init_params(k_init, ppo_stack.make_spec(obs_shape, aspec, config))
   update = ppo_stack.make_update(config)
-  box = {"s": ppo_stack.init_state(k_learner, params, config)}
+  box = {"s": ppo_stack.build_for_spec(config, obs_shape, aspec)}
   rng = np.random.default_rng(0)
   T, N = int(t.rollout_len), int(t.num_envs)
   stacks = lambda *shape: rng.integers(0, 256, (*shape, *obs_shape), dtype=np.uint8)

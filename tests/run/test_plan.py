@@ -82,4 +82,15 @@ def test_measure_times_every_call_on_the_toy_env(spec):
   est = plan.estimate(c, t)
   assert est["total_s"] > 0 and (est["rep_updates"] > 0) == lfa
   assert any(("Actor:" if lfa else "envs:") in line for line in lines)
-  assert plan.measure(c, repeats=1, envs=False, log=lines.append).env_note == "envs not measured (--no_envs)"
+
+
+def test_env_measurement_is_skipped_or_noted_never_fatal():
+  def no_simulator():
+    raise ImportError("vizdoom is not installed")
+
+  lines = []
+  skipped = plan._with_envs(plan.Timings(1.0, 1.0, 1.0, 1.0, 1.0), False, lines.append, no_simulator)
+  assert skipped.env_note == "envs not measured (--no_envs)" and lines == []
+  noted = plan._with_envs(plan.Timings(1.0, 1.0, 1.0, 1.0, 1.0), True, lines.append, no_simulator)
+  assert noted.env_note == "envs not measured (ImportError: vizdoom is not installed)"
+  assert noted.random_chunk_s is None and lines == ["  " + noted.env_note]
