@@ -229,10 +229,10 @@ class Agent:
     t, log_cfg = self.config.train, self.config.log
     return [
         loop.Stage(STAGE_COLLECT, self._collect, lambda steps: steps >= t.pretrain_steps,
-                   save_every=int(log_cfg.checkpoint_every)),
+                   save_every=int(log_cfg.checkpoint_every), replay_required=True),
         loop.Stage(STAGE_PRETRAIN, self._pretrain, lambda _: self.host["pretrain_epoch"] >= t.pretrain_epochs,
                    save_every=int(log_cfg.get("pretrain_checkpoint_every", 0)),
-                   progress=lambda: int(self.host["pretrain_updates"]), finish=self._health),
+                   progress=lambda: int(self.host["pretrain_updates"]), finish=self._health, replay_required=True),
         loop.Stage(STAGE_JOINT, self._joint, lambda steps: steps >= t.total_steps,
                    save_every=int(log_cfg.checkpoint_every), evaluates=True),
     ]

@@ -391,6 +391,9 @@ class Agent(stack.StackAgent):
   build = staticmethod(build)
   update_step = staticmethod(update_step)
   act_deterministic = staticmethod(act_deterministic)
+  # Its updates sample the replay from the first vector step after a resume: from an empty one,
+  # the first updates would draw again and again from a handful of transitions.
+  REPLAY_REQUIRED = True
 
   def __init__(self, config, seeds: Sequence[int], seed_exec: str):
     super().__init__(config, seeds, seed_exec)

@@ -148,6 +148,8 @@ class StackAgent:
 
   algo = ""
   STAGE = "train"
+  # Whether training cannot resume from a checkpoint without the agent's replay (loop.Stage).
+  REPLAY_REQUIRED = False
 
   def __init__(self, config, seeds: Sequence[int], seed_exec: str):
     if config.algo != self.algo:
@@ -174,7 +176,8 @@ class StackAgent:
   def stages(self) -> list:
     t = self.config.train
     return [loop.Stage(self.STAGE, self.iteration, lambda steps: steps >= t.total_steps,
-                       save_every=int(self.config.log.checkpoint_every), evaluates=True)]
+                       save_every=int(self.config.log.checkpoint_every), evaluates=True,
+                       replay_required=self.REPLAY_REQUIRED)]
 
   def iteration(self, state, env_steps: int):
     raise NotImplementedError

@@ -132,3 +132,67 @@ def load_params(workdir: str | os.PathLike, index: int = 0, step: Optional[int] 
   params = seeds_lib.index(state.params, seeds.index(seed)) if stacked else state.params
   where = f"{checkpointer.directory / str(step)}" + (f" seed {seed}" if len(seeds) > 1 else "")
   return config, params, f"{where} (env step {host['env_steps']})"
+
+
+# ----------------------------------------------------------------------------- packing a run for a commit
+
+REPLAY_ITEM = "replay"
+
+
+def _dir_bytes(path: Path) -> int:
+  return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = False) -> dict:
+  """Copies the training run(s) under `workdir` to `out` without their replay buffers.
+
+  Every run found there (a folder with checkpoints/: one run, or bin/ablate.py's variant
+  folders) keeps its logs, configs and summary, and its latest and best checkpoints (every
+  one with `all_steps`) without the replay item; `corrupt_checkpoints/` is left out. The
+  copy is small enough to commit (an LFA seed's train state is about 9 MB; its replay of
+  10k to 100k frames is 50 to 500 MB), and training resumes from it with the same command
+  and `--workdir out`: a stage that refills its replay (LFA's joint stage) continues with an
+  empty one and records the env step in the checkpoint's `replay_dropped`; a stage that
+  needs the lost data (LFA's Stage 1, sac_stack) refuses with an error.
+
+  Returns {"runs": [run folders, relative to workdir], "bytes": size of the copy,
+  "dropped_bytes": size of what was left out}.
+  """
+  import shutil
+
+  src, dest = Path(workdir).absolute(), Path(out).absolute()
+  if not src.is_dir():
+    raise FileNotFoundError(f"{workdir} is not a folder; pass a training workdir")
+  if dest == src or src in dest.parents:
+    raise ValueError(f"--out {out} lies inside {workdir}; pick a folder outside it")
+  if dest.exists() and any(dest.iterdir()):
+    raise FileExistsError(f"{out} exists and is not empty; pick a new folder or remove it")
+  runs = sorted(p.parent for p in src.rglob(ckpt_lib.CHECKPOINT_DIR) if p.is_dir())
+  if not runs:
+    raise ckpt_lib.CheckpointError(f"no checkpoints under {workdir}: nothing to resume from")
+  keep = {}
+  for run in runs:
+    checkpointer = ckpt_lib.Checkpointer(run, create=False)
+    try:
+      steps = checkpointer.all_steps()
+      keep[run / ckpt_lib.CHECKPOINT_DIR] = ({str(s) for s in steps} if all_steps else
+                                             {str(s) for s in (checkpointer.latest_step(), checkpointer.best_step())
+                                              if s is not None})
+    finally:
+      checkpointer.close()
+  dropped = 0
+
+  def ignore(folder: str, names: list[str]) -> set[str]:
+    nonlocal dropped
+    folder = Path(folder)
+    left = set()
+    if folder in keep:  # a checkpoints/ folder: the steps not kept
+      left = {n for n in names if n.isdigit() and n not in keep[folder]}
+    elif folder.parent in keep and REPLAY_ITEM in names:  # checkpoints/<n>/: its replay
+      left = {REPLAY_ITEM}
+    left |= {n for n in names if n == ckpt_lib.QUARANTINE_DIR}
+    dropped += sum(_dir_bytes(folder / n) if (folder / n).is_dir() else (folder / n).stat().st_size for n in left)
+    return left
+
+  shutil.copytree(src, dest, ignore=ignore, dirs_exist_ok=True)
+  return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": _dir_bytes(dest), "dropped_bytes": dropped}

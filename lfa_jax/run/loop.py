@@ -64,7 +64,10 @@ class Stage(NamedTuple):
   every step. One checkpoint every `save_every` units of the stage's work (0: only at
   the stage's end), counted by progress() (None: env steps). evaluates: an evaluation
   every eval.every env steps and at the end of training. finish(state, env_steps) ->
-  per-seed metrics written when the stage ends (None: nothing).
+  per-seed metrics written when the stage ends (None: nothing). replay_required: the
+  stage cannot resume from a checkpoint without its replay (one packed for a commit by
+  `lfa_jax.run.export.pack_workdir`); a stage that refills the replay before it samples
+  it resumes from one with a warning, and the loop records the env step in `replay_dropped`.
   """
   name: str
   step: Callable[[Any, int], tuple]
@@ -73,6 +76,7 @@ class Stage(NamedTuple):
   progress: Optional[Callable[[], int]] = None
   evaluates: bool = False
   finish: Optional[Callable[[Any, int], Sequence[dict]]] = None
+  replay_required: bool = False
 
 
 class Agent(Protocol):
@@ -216,8 +220,23 @@ class Loop:
       self.host["stage"] = last.name
     if replay is not None:
       self.agent.load_replay_state([replay[f"seed_{s}"] for s in self.seeds])
+    elif self.agent.replay_state() is not None:  # the agent keeps a replay; this checkpoint has none
+      self._resume_without_replay(step, where)
     log.info("resumed %s from checkpoint %d at env step %d (stage %s)", self.workdir, step, self.env_steps,
              self.host["stage"])
+
+  def _resume_without_replay(self, step: int, where: Path) -> None:
+    stage = self._stage()
+    if stage is not None and stage.replay_required:
+      raise ckpt_lib.CheckpointError(
+          f"checkpoint {where} has no replay (a packed workdir, or one saved with log.save_replay=False), and "
+          f"stage {stage.name!r} cannot continue without the data it holds. Resume from the workdir that "
+          f"wrote it, or start a new workdir.")
+    if stage is None:  # a finished run: nothing will sample the replay
+      return
+    log.warning("checkpoint %d has no replay: stage %s resumes at env step %d with an empty replay that its "
+                "next rollouts refill (the data stored before it is lost)", step, stage.name, self.env_steps)
+    self.host["replay_dropped"] = list(self.host.get("replay_dropped", [])) + [self.env_steps]
 
   @property
   def env_steps(self) -> int:

@@ -391,6 +391,25 @@ def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
   assert sorted(p.name for p in (wd / "checkpoints").iterdir()) == before
 
 
+def test_a_packed_baseline_resumes_only_if_it_keeps_no_replay(tmp_path, caplog):
+  """bin/pack.py drops replays: ppo_stack keeps none, so its copy resumes with nothing lost; sac_stack's updates
+  sample its replay from the first step, so its copy is refused."""
+  ppo = _tiny("smoke,ppo_stack")
+  loop.train(ppo, str(tmp_path / "ppo"), progress=False)
+  layout.pack(tmp_path / "ppo", tmp_path / "ppo_packed")
+  ppo.train.total_steps = 1024
+  with caplog.at_level("WARNING"):
+    out = loop.train(ppo, str(tmp_path / "ppo_packed"), progress=False)
+  assert out["env_steps"] == 1024 and out["stage"] == loop.DONE and "has no replay" not in caplog.text
+  sac = _tiny("smoke,sac_stack", **{"train.total_steps": 256, "eval.every": 256, "eval.episodes": 1})
+  loop.train(sac, str(tmp_path / "sac"), progress=False)
+  layout.pack(tmp_path / "sac", tmp_path / "sac_packed")
+  sac.train.total_steps = 512
+  with pytest.raises(ckpt_lib.CheckpointError, match="has no replay.*'train' cannot continue"):
+    loop.train(sac, str(tmp_path / "sac_packed"), progress=False)
+  assert loop.train(sac, str(tmp_path / "sac"), progress=False)["env_steps"] == 512  # the original resumes
+
+
 @pytest.mark.parametrize("algo, other", [("lfa", "smoke,ppo_stack"), ("ppo_stack", "smoke"),
                                          ("sac_stack", "smoke,ppo_stack")])
 def test_each_agent_trains_its_own_algo_only(algo, other):

@@ -307,6 +307,67 @@ def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
   assert [r["pretrain/epoch"] for r in layout.read_metrics(tmp_path / "run") if "pretrain/epoch" in r] == [1, 2]
 
 
+def _dirs_named(root, name) -> list:
+  return [p for p in Path(root).rglob(name) if p.is_dir()]
+
+
+def test_a_packed_run_has_no_replay_and_resumes_stage_2_refilling_it(finished_run, tmp_path, caplog):
+  """bin/pack.py's copy: the latest and best checkpoints without replay; Stage 2 resumes from it with an empty
+  replay that the next rollout refills, and the checkpoint records where the stored data was lost."""
+  wd = _copy(finished_run, tmp_path)
+  steps, latest, best = _steps(wd)
+  assert len(steps) > len({latest, best}) and _dirs_named(wd / "checkpoints", "replay")
+  out = layout.pack(wd, tmp_path / "packed")
+  packed = tmp_path / "packed"
+  assert out["runs"] == ["."] and out["dropped_bytes"] > 0
+  assert sorted(int(p.name) for p in (packed / "checkpoints").iterdir()) == sorted({latest, best})
+  assert not _dirs_named(packed, "replay")
+  assert layout.read_metrics(packed) == layout.read_metrics(wd)
+  assert out["bytes"] + out["dropped_bytes"] == layout._dir_bytes(wd)  # pylint: disable=protected-access
+  with pytest.raises(FileExistsError, match="not empty"):
+    layout.pack(wd, packed)
+  with pytest.raises(ValueError, match="inside"):
+    layout.pack(wd, wd / "sub")
+
+  c = _tiny(**{"train.total_steps": 4096})
+  with caplog.at_level("WARNING"):
+    t = _loop(c, packed)
+  try:
+    assert t.resumed_from == latest and t.env_steps == 3072
+    assert "has no replay" in caplog.text and t.host["replay_dropped"] == [3072]
+    assert len(t.agent.runs[0].replay) == 0
+  finally:
+    _close(t)
+  summary = loop.train(c, str(packed), progress=False)
+  assert summary["env_steps"] == 4096 and summary["stage"] == loop.DONE
+  host = _latest_host(packed)
+  assert host["replay_dropped"] == [3072]
+  refilled = ckpt_lib.Checkpointer(packed, create=False)
+  try:
+    _, _, replay = refilled.restore(t.state)
+  finally:
+    refilled.close()
+  # The replay holds the two rollouts since the resume, and only them.
+  assert replay[f"seed_{c.seed}"]["obs"].shape[:2] == (c.train.num_envs, (4096 - 3072) // c.train.num_envs)
+  recs = layout.read_metrics(packed)
+  assert [r["step"] for r in recs if "rep/loss" in r][-2:] == [3584, 4096]
+
+
+def test_a_packed_stage1_checkpoint_is_refused_for_training(tmp_path):
+  """Stage 1 pre-trains on the random frames in its replay: without them it cannot go on."""
+  c = _tiny()
+  t = _loop(c, tmp_path / "run")
+  try:
+    _run_stages(t, (lfa_agent.STAGE_COLLECT,))
+    assert t.host["stage"] == lfa_agent.STAGE_PRETRAIN
+  finally:
+    _close(t)
+  layout.pack(tmp_path / "run", tmp_path / "packed")
+  with pytest.raises(ckpt_lib.CheckpointError, match="has no replay.*'pretrain' cannot continue"):
+    _loop(c, tmp_path / "packed")
+  assert export.load_agent(tmp_path / "packed").params is not None  # it still evaluates
+
+
 class _NoBar:
   def update(self, n):
     pass

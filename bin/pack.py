@@ -1,0 +1,38 @@
+#!/usr/bin/env python
+"""Copies a training workdir without its replay buffers, to commit and resume elsewhere.
+
+  python bin/pack.py --workdir runs/tc --out results/takecover/resume
+  python bin/pack.py --workdir runs/tc_vs_ppo --out packed/tc_vs_ppo      # every variant of an ablation
+  python bin/train.py --config configs/experiment.py:takecover,cpu --workdir results/takecover/resume
+
+Keeps the logs, configs, summaries and the latest and best checkpoints (--all_steps: every
+one) of each run under --workdir, each without its replay. Training resumes from the copy
+with the same command: LFA's joint stage continues with an empty replay that its next
+rollouts refill (the log says so, and the checkpoint's host record keeps the env step in
+`replay_dropped`); LFA's Stage 1 and sac_stack need their replay and refuse.
+`lfa_jax.run.layout.pack` does it.
+"""
+
+from absl import app, flags
+
+from lfa_jax import cli
+from lfa_jax.run import layout
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir (or a folder of them, e.g. bin/ablate.py's).",
+                               required=True)
+_OUT = flags.DEFINE_string("out", None, "New folder for the copy.", required=True)
+_ALL_STEPS = flags.DEFINE_bool("all_steps", False, "Keep every checkpoint, not only the latest and the best.")
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  out = layout.pack(_WORKDIR.value, _OUT.value, all_steps=_ALL_STEPS.value)
+  mb = lambda n: f"{n / 2**20:.1f} MiB"
+  print(f"packed {len(out['runs'])} run(s) of {_WORKDIR.value} into {_OUT.value}: {mb(out['bytes'])} "
+        f"(left out {mb(out['dropped_bytes'])} of replay and older checkpoints)")
+  return 0
+
+
+if __name__ == "__main__":
+  cli.run(main, user_errors=(FileExistsError,))
