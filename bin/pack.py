@@ -7,9 +7,9 @@
 
 Keeps the logs, configs, summaries and the latest and best checkpoints (--all_steps: every
 one) of each run under --workdir, each without its replay. Training resumes from the copy
-with the same command: LFA's joint stage continues with an empty replay that its next
-rollouts refill (the log says so, and the checkpoint's host record keeps the env step in
-`replay_dropped`); LFA's Stage 1 and sac_stack need their replay and refuse.
+with the same command: LFA's Stage 1 collects its random frames again and checks them
+against the saved sha256 (`replay_rebuilt`); its joint stage continues with an empty replay
+that the next rollouts refill (`replay_dropped`); sac_stack needs its replay and refuses.
 `lfa_jax.run.layout.pack` does it.
 """
 

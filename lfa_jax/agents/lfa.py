@@ -269,6 +269,26 @@ class Agent:
     for run, r in zip(self.runs, replays):
       run.replay.load_state_dict(r)
 
+  def regenerate_replay(self, env_steps: int) -> Optional[list[dict]]:
+    """Stage 1's random frames of the first `env_steps` steps, collected again in the same chunks.
+
+    Only a fresh agent (the one the loop builds to resume) and only while the replay holds
+    nothing but that collection (env_steps <= train.pretrain_steps, before Stage 2's first
+    rollout): its actors and envs start from the seeds as the run's did, so a deterministic
+    env gives the same frames. None otherwise.
+    """
+    t = self.config.train
+    if env_steps > t.pretrain_steps or self.host["rollouts"] or any(len(run.replay) for run in self.runs):
+      return None
+    done = 0
+    while done < env_steps:
+      _, out = self._collect(None, done)
+      done += out.steps
+    if done != env_steps:  # collected in other chunks than these: not the run's data
+      self.load_replay_state([{} for _ in self.runs])
+      return None
+    return self.replay_state()
+
   def close(self) -> None:
     for run in self.runs:
       try:

@@ -206,6 +206,9 @@ class StackAgent:
   def load_replay_state(self, replays) -> None:
     pass
 
+  def regenerate_replay(self, env_steps: int):
+    return None
+
   def close(self) -> None:
     for run in self.runs:
       run.close()

@@ -342,6 +342,17 @@ class Checkpointer:
                             f"({type(e).__name__}: {e})") from e
     return dict(restored["host"])
 
+  def saved_digests(self, step: int) -> dict:
+    """The sha256 digests saved with checkpoint `step` ({} for a checkpoint from before them)."""
+    if not (self.directory / str(step) / INTEGRITY_ITEM).exists():
+      return {}
+    try:
+      restored = self.manager.restore(step, args=ocp.args.Composite(**{INTEGRITY_ITEM: ocp.args.JsonRestore()}))
+    except Exception as e:  # orbax raises many types for truncated or altered files
+      raise CheckpointError(f"checkpoint {step} ({self.directory / str(step)}) has no readable digests "
+                            f"({type(e).__name__}: {e})") from e
+    return dict(restored[INTEGRITY_ITEM])
+
   def restore_intact(self, target_state, with_replay: bool = True):
     """(step, state, host, replay) of the newest checkpoint that restores intact; None without checkpoints.
 

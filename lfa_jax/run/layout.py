@@ -151,9 +151,9 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = F
   one with `all_steps`) without the replay item; `corrupt_checkpoints/` is left out. The
   copy is small enough to commit (an LFA seed's train state is about 9 MB; its replay of
   10k to 100k frames is 50 to 500 MB), and training resumes from it with the same command
-  and `--workdir out`: a stage that refills its replay (LFA's joint stage) continues with an
-  empty one and records the env step in the checkpoint's `replay_dropped`; a stage that
-  needs the lost data (LFA's Stage 1, sac_stack) refuses with an error.
+  and `--workdir out`: LFA's Stage 1 collects its random data again, kept only if it
+  matches the saved sha256 (`replay_rebuilt`); LFA's joint stage continues with an empty
+  replay that its rollouts refill (`replay_dropped`); sac_stack refuses (`lfa_jax.run.loop`).
 
   Returns {"runs": [run folders, relative to workdir], "bytes": size of the copy,
   "dropped_bytes": size of what was left out}.

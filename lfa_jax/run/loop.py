@@ -66,8 +66,10 @@ class Stage(NamedTuple):
   every eval.every env steps and at the end of training. finish(state, env_steps) ->
   per-seed metrics written when the stage ends (None: nothing). replay_required: the
   stage cannot resume from a checkpoint without its replay (one packed for a commit by
-  `lfa_jax.run.export.pack_workdir`); a stage that refills the replay before it samples
-  it resumes from one with a warning, and the loop records the env step in `replay_dropped`.
+  `lfa_jax.run.layout.pack`) unless the agent rebuilds it exactly (`regenerate_replay`,
+  checked against the saved digest; the env steps go to the host's `replay_rebuilt`); a
+  stage that refills the replay before it samples it resumes from one with an empty replay
+  and a warning, and the loop records the env step in `replay_dropped`.
   """
   name: str
   step: Callable[[Any, int], tuple]
@@ -105,7 +107,13 @@ class Agent(Protocol):
   def replay_state(self) -> Optional[Sequence[dict]]:
     """Each seed's replay as arrays (None: the agent keeps none)."""
 
-  def load_replay_state(self, replays: Sequence[dict]) -> None: ...
+  def load_replay_state(self, replays: Sequence[dict]) -> None:
+    """Replaces each seed's replay ({}: empties it)."""
+
+  def regenerate_replay(self, env_steps: int) -> Optional[Sequence[dict]]:
+    """Each seed's replay as it stood at `env_steps`, rebuilt (and loaded) by running again what wrote it, where
+    that is deterministic, as a fresh agent's random Stage 1 collection is; None where the agent cannot. The
+    loop keeps it only if it matches the digest saved with the checkpoint."""
 
   def close(self) -> None: ...
 
@@ -226,14 +234,28 @@ class Loop:
              self.host["stage"])
 
   def _resume_without_replay(self, step: int, where: Path) -> None:
+    """A checkpoint without the replay (a packed workdir): rebuild it where the agent can, else refill or refuse."""
     stage = self._stage()
-    if stage is not None and stage.replay_required:
-      raise ckpt_lib.CheckpointError(
-          f"checkpoint {where} has no replay (a packed workdir, or one saved with log.save_replay=False), and "
-          f"stage {stage.name!r} cannot continue without the data it holds. Resume from the workdir that "
-          f"wrote it, or start a new workdir.")
     if stage is None:  # a finished run: nothing will sample the replay
       return
+    rebuilt = self.agent.regenerate_replay(self.env_steps)
+    if rebuilt is not None:
+      want = self.checkpointer.saved_digests(step).get("replay")
+      got = ckpt_lib.tree_digest({f"seed_{s}": r for s, r in zip(self.seeds, rebuilt)})
+      if got == want:
+        log.info("checkpoint %d has no replay: rebuilt it by collecting its %d steps again (sha256 matches the "
+                 "saved replay's)", step, self.env_steps)
+        self.host["replay_rebuilt"] = list(self.host.get("replay_rebuilt", [])) + [self.env_steps]
+        return
+      self.agent.load_replay_state([{} for _ in self.seeds])
+      log.warning("checkpoint %d has no replay, and collecting its steps again gave other data than the saved "
+                  "replay (sha256 %s, saved %s)", step, got[:12], str(want)[:12])
+    if stage.replay_required:
+      raise ckpt_lib.CheckpointError(
+          f"checkpoint {where} has no replay (a packed workdir, or one saved with log.save_replay=False), and "
+          f"stage {stage.name!r} cannot continue without the data it holds"
+          + (", which collecting it again did not reproduce" if rebuilt is not None else "")
+          + ". Resume from the workdir that wrote it, or start a new workdir.")
     log.warning("checkpoint %d has no replay: stage %s resumes at env step %d with an empty replay that its "
                 "next rollouts refill (the data stored before it is lost)", step, stage.name, self.env_steps)
     self.host["replay_dropped"] = list(self.host.get("replay_dropped", [])) + [self.env_steps]

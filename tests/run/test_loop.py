@@ -353,19 +353,52 @@ def test_a_packed_run_has_no_replay_and_resumes_stage_2_refilling_it(finished_ru
   assert [r["step"] for r in recs if "rep/loss" in r][-2:] == [3584, 4096]
 
 
-def test_a_packed_stage1_checkpoint_is_refused_for_training(tmp_path):
-  """Stage 1 pre-trains on the random frames in its replay: without them it cannot go on."""
-  c = _tiny()
+def _collected(tmp_path, c) -> tuple[Path, list]:
+  """A run stopped after Stage 1's random collection, and its replay."""
   t = _loop(c, tmp_path / "run")
   try:
     _run_stages(t, (lfa_agent.STAGE_COLLECT,))
     assert t.host["stage"] == lfa_agent.STAGE_PRETRAIN
+    return tmp_path / "run", t.agent.replay_state()
   finally:
     _close(t)
-  layout.pack(tmp_path / "run", tmp_path / "packed")
-  with pytest.raises(ckpt_lib.CheckpointError, match="has no replay.*'pretrain' cannot continue"):
+
+
+def test_a_packed_stage1_checkpoint_collects_its_replay_again_and_resumes(tmp_path, caplog):
+  """Stage 1 pre-trains on the random frames in its replay: a packed copy has none, so the resume collects them
+  again (fresh actors start from the seeds as the run's did) and goes on only if their sha256 is the saved one."""
+  c = _tiny()
+  wd, replay = _collected(tmp_path, c)
+  layout.pack(wd, tmp_path / "packed")
+  assert not _dirs_named(tmp_path / "packed", "replay")
+  with caplog.at_level("INFO"):
+    t = _loop(c, tmp_path / "packed")
+  try:
+    assert t.host["replay_rebuilt"] == [c.train.pretrain_steps] and "rebuilt it" in caplog.text
+    got = t.agent.replay_state()
+    for want, have in zip(replay, got):
+      assert sorted(want) == sorted(have) == ["actions", "capacity", "is_first", "obs"]
+      for k in want:
+        np.testing.assert_array_equal(want[k], have[k])
+    _run_stages(t, STAGE1)
+    assert t.host["stage"] == lfa_agent.STAGE_JOINT and t.agent.host["pretrain_epoch"] == c.train.pretrain_epochs
+  finally:
+    _close(t)
+
+
+def test_a_packed_stage1_checkpoint_whose_data_is_not_reproduced_is_refused(tmp_path):
+  """An env that does not replay the same frames (here: a saved digest that no longer matches) cannot resume
+  Stage 1 from a packed copy; the copy still evaluates."""
+  c = _tiny()
+  wd, _ = _collected(tmp_path, c)
+  layout.pack(wd, tmp_path / "packed")
+  step = _steps(tmp_path / "packed")[1]
+  meta = tmp_path / "packed" / "checkpoints" / str(step) / ckpt_lib.INTEGRITY_ITEM / "metadata"
+  digests = json.loads(meta.read_text())
+  meta.write_text(json.dumps(dict(digests, replay="0" * 64)))
+  with pytest.raises(ckpt_lib.CheckpointError, match="has no replay.*'pretrain' cannot continue.*did not reproduce"):
     _loop(c, tmp_path / "packed")
-  assert export.load_agent(tmp_path / "packed").params is not None  # it still evaluates
+  assert export.load_agent(tmp_path / "packed").params is not None
 
 
 class _NoBar:
