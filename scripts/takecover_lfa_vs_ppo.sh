@@ -6,6 +6,10 @@
 #   STEPS=50000 bash scripts/takecover_lfa_vs_ppo.sh runs/tc_vs_ppo results/takecover/vs_ppo_stack
 # VARIANTS=joint or VARIANTS=ppo_stack trains one side only (e.g. one per session); resumable: run it
 # again after an interruption, and a finished variant is not retrained.
+# Across machines: stop it with SIGTERM (it saves a checkpoint), then
+#   python bin/pack.py --workdir runs/tc_vs_ppo --out results/takecover/vs_ppo_stack/resume
+# and commit that folder (no replay: about 9 MB a seed and checkpoint). On the next machine, copy it
+# back to runs/tc_vs_ppo and run this script again with the same STEPS and VARIANTS.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 workdir=${1:-runs/tc_vs_ppo}
