@@ -5,6 +5,9 @@
   python bin/train.py --config configs/experiment.py:smoke --workdir runs/smoke --config.seed=42
   python bin/train.py --config configs/experiment.py:takecover,ppo_stack --workdir runs/takecover_ppo_stack
   python bin/train.py --config configs/experiment.py:smoke --workdir runs/smoke5 --seeds 0,42,123,456,789
+  # a Stage 2 variant from another run's checkpoint (here the one at the end of its Stage 1)
+  python bin/train.py --config configs/experiment.py:takecover,cpu --workdir runs/tc_pc --start_from runs/tc \
+      --start_step 3 --config.loss.policy_coef=30
 
 Running again with the same workdir resumes from its latest intact checkpoint. A mistake
 (a config value out of range, an unknown config key, an unusable workdir) is one
@@ -20,6 +23,9 @@ _CONFIG = cli.define_config_flag()
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints, logs and the resolved config go.", required=True)
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
 _SEEDS = flags.DEFINE_list("seeds", None, "Seeds trained together in lockstep (default: config.seed alone).")
+_START_FROM = flags.DEFINE_string("start_from", None, "Begin a new workdir at a checkpoint of this run; the config "
+                                  "may change any field that keeps the train state's shapes.")
+_START_STEP = flags.DEFINE_integer("start_step", None, "The checkpoint of --start_from (default: its latest).")
 _SEED_EXEC = flags.DEFINE_enum("seed_exec", None, ["auto", "vmap", "map", "loop"],
                                "How updates run over the seeds (default: config.train.seed_exec).")
 
@@ -29,7 +35,7 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   logging.set_verbosity(logging.INFO)
   summary = loop.train(_CONFIG.value, _WORKDIR.value, seeds=cli.int_list(_SEEDS), progress=_PROGRESS.value,
-                       seed_exec=_SEED_EXEC.value)
+                       seed_exec=_SEED_EXEC.value, start_from=_START_FROM.value, start_step=_START_STEP.value)
   print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()})
 
 

@@ -103,6 +103,18 @@ def has_checkpoint(workdir: str | os.PathLike) -> bool:
   return any(d.is_dir() and any(p.name.isdigit() and p.is_dir() for p in d.iterdir()) for d in dirs)
 
 
+def config_changes(old: Mapping[str, Any], config) -> dict:
+  """{field: (value in the saved config dict `old`, value in `config`)} of every field that differs.
+
+  A field added to the default config after `old` was written differs only off its default.
+  """
+  new = json.loads(json.dumps(config_to_dict(config), default=list))
+  a, b = _flatten(old), _flatten(new)
+  defaults = _flatten(json.loads(json.dumps(config_lib.default_config().to_dict(), default=list)))
+  return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b))
+          if a.get(k) != b.get(k) and not (k not in a and k in defaults and b.get(k) == defaults[k])}
+
+
 def check_config(workdir: str | os.PathLike, config) -> None:
   """Raises CheckpointError when `workdir` has checkpoints of another config; writes nothing.
 
@@ -112,16 +124,11 @@ def check_config(workdir: str | os.PathLike, config) -> None:
   path = Path(workdir) / CONFIG_FILE
   if not path.exists() or not has_checkpoint(workdir):
     return
-  new = json.loads(json.dumps(config_to_dict(config), default=list))
   old = load_config_dict(workdir)
-  check_algo(old, new.get("algo", DEFAULT_ALGO), workdir)
-  a, b = _flatten(old), _flatten(new)
-  # A key added to the default config after the workdir was written is no difference at its default value.
-  defaults = _flatten(json.loads(json.dumps(config_lib.default_config().to_dict(), default=list)))
-  diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES
-                and not (k not in a and k in defaults and b.get(k) == defaults[k]))
+  check_algo(old, config.get("algo", DEFAULT_ALGO), workdir)
+  diff = {k: v for k, v in config_changes(old, config).items() if k not in RESUMABLE_CHANGES}
   if diff:
-    details = "; ".join(f"{k}: {a.get(k)!r} in the workdir, {b.get(k)!r} now" for k in diff)
+    details = "; ".join(f"{k}: {a!r} in the workdir, {b!r} now" for k, (a, b) in diff.items())
     raise CheckpointError(
         f"workdir {workdir} belongs to a different config ({details}). "
         f"Use a new --workdir, or pass the same config to resume.")
@@ -214,6 +221,16 @@ def tree_digest(tree) -> str:
 def json_digest(obj) -> str:
   """sha256 of `obj` as canonical JSON (after a JSON round trip, so tuples and lists agree)."""
   return hashlib.sha256(json.dumps(json.loads(json.dumps(obj)), sort_keys=True).encode()).hexdigest()
+
+
+def shape_mismatches(target, restored) -> list[str]:
+  """'<path>: saved <shape>, expected <shape>' for each array leaf whose shape differs from the target's."""
+  want = dict(jax.tree_util.tree_flatten_with_path(target)[0])
+  bad = []
+  for path, x in jax.tree_util.tree_flatten_with_path(restored)[0]:
+    if path in want and np.shape(x) != np.shape(want[path]):
+      bad.append(f"{jax.tree_util.keystr(path)}: saved {np.shape(x)}, expected {np.shape(want[path])}")
+  return bad
 
 
 def nonfinite_leaves(tree) -> list[str]:
@@ -325,6 +342,11 @@ class Checkpointer:
       if bad:
         raise CheckpointError(f"checkpoint {step} ({item_dir}) is corrupt: the sha256 of its {' and '.join(bad)} "
                               f"does not match the one saved with it. {fix}")
+    bad = shape_mismatches(target, restored["state"])
+    if bad:
+      raise CheckpointError(f"checkpoint {step} ({item_dir}) does not match this config: "
+                            f"{'; '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}. Load it with the config it "
+                            f"was saved with (its workdir's config.json), or start a new workdir.")
     bad = nonfinite_leaves(restored["state"])
     if bad:
       raise CheckpointError(f"checkpoint {step} ({item_dir}) is corrupt: non-finite values in "

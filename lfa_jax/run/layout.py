@@ -196,3 +196,60 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = F
 
   shutil.copytree(src, dest, ignore=ignore, dirs_exist_ok=True)
   return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": _dir_bytes(dest), "dropped_bytes": dropped}
+
+
+# ----------------------------------------------------------------------------- starting a run from another's checkpoint
+
+FORKED_FROM_FILE = "forked_from.json"
+
+
+def fork(src: str | os.PathLike, dest: str | os.PathLike, config, step: Optional[int] = None) -> dict:
+  """Makes `dest` a new workdir that resumes from checkpoint `step` (default: the latest) of the run in `src`.
+
+  For variants that share what comes before that checkpoint (say, Stage 2 settings after one
+  Stage 1): `config` may differ from src's in any field that leaves the train state's
+  shapes as they are (a field that changes them fails at the restore, naming the checkpoint).
+  `dest` gets that checkpoint (replay included), seeds.json, each seed's log up to it (the
+  loop cuts the log back to the checkpoint), and `forked_from.json`: src, step, env step and
+  the changed fields. src is only read. Returns that record; called again for the same src
+  (and step) on a `dest` it made, it copies nothing and returns the record, so the same
+  command resumes the new run.
+  """
+  import shutil
+
+  src, dest = Path(src), Path(dest)
+  if not is_run(src):
+    raise ckpt_lib.CheckpointError(f"{src} is not a training workdir of this layout (no {SEEDS_FILE}); "
+                                   f"pass the workdir of the run to start from")
+  if (dest / FORKED_FROM_FILE).exists():  # started already: the same command resumes it
+    record = json.loads((dest / FORKED_FROM_FILE).read_text())
+    if record["workdir"] == str(src.absolute()) and (step is None or int(step) == record["step"]):
+      return record
+    raise ckpt_lib.CheckpointError(f"{dest} was started from checkpoint {record['step']} of {record['workdir']}, "
+                                   f"not from {src}" + ("" if step is None else f" checkpoint {step}")
+                                   + "; pick a new --workdir")
+  if ckpt_lib.has_checkpoint(dest):
+    raise ckpt_lib.CheckpointError(f"{dest} already holds a run; pick a new --workdir to start from {src}")
+  checkpointer = ckpt_lib.Checkpointer(src, create=False)
+  try:
+    step = checkpointer.latest_step() if step is None else int(step)
+    if step is None or step not in checkpointer.all_steps():
+      raise ckpt_lib.CheckpointError(f"no checkpoint {step} in {checkpointer.directory}; "
+                                     f"have {checkpointer.all_steps()}")
+    host = checkpointer.restore_host(step)
+  finally:
+    checkpointer.close()
+  ckpt_lib.check_algo(host, config.get("algo", ckpt_lib.DEFAULT_ALGO), src)
+  changes = ckpt_lib.config_changes(ckpt_lib.load_config_dict(src), config)
+  changes.pop("log.machine", None)  # where each run started: informational
+  record = {"workdir": str(src.absolute()), "step": step, "env_steps": int(host["env_steps"]),
+            "stage": host.get("stage"), "changes": {k: {"from": a, "to": b} for k, (a, b) in changes.items()}}
+  shutil.copytree(src / ckpt_lib.CHECKPOINT_DIR / str(step), dest / ckpt_lib.CHECKPOINT_DIR / str(step))
+  shutil.copy(src / SEEDS_FILE, dest / SEEDS_FILE)
+  for seed in read_seeds(src):
+    log_file = seed_dir(src, seed) / metrics_lib.METRICS_FILE
+    if log_file.exists():
+      seed_dir(dest, seed).mkdir(parents=True, exist_ok=True)
+      shutil.copy(log_file, seed_dir(dest, seed) / metrics_lib.METRICS_FILE)
+  ckpt_lib.write_json_atomic(dest / FORKED_FROM_FILE, record)
+  return record

@@ -406,7 +406,22 @@ class Loop:
 
 
 def train(config, workdir: str, seeds: Optional[Sequence[int]] = None, progress: bool = True,
-          seed_exec: Optional[str] = None) -> dict:
-  """Runs (or resumes) `config` over `seeds` (default: config.seed alone) in `workdir`; returns its summary."""
+          seed_exec: Optional[str] = None, start_from: Optional[str] = None,
+          start_step: Optional[int] = None) -> dict:
+  """Runs (or resumes) `config` over `seeds` (default: config.seed alone) in `workdir`; returns its summary.
+
+  `start_from`: a new workdir begins at checkpoint `start_step` (default: the latest) of that
+  run, under `config` (`lfa_jax.run.layout.fork`; the same call again resumes it). A
+  compute_dtype of 'auto' takes the source run's.
+  """
   from lfa_jax import agents
+  if start_from is not None:
+    config_lib.validate(config)
+    config = hardware.resolve_config(config, start_from)  # 'auto' keeps the dtype the source computed in
+    record = layout.fork(start_from, workdir, config, start_step)
+    log.info("%s starts from checkpoint %d of %s (env step %d, stage %s); changed fields: %s", workdir,
+             record["step"], record["workdir"], record["env_steps"], record["stage"],
+             ", ".join(f"{k} {v['from']!r} -> {v['to']!r}" for k, v in record["changes"].items()) or "none")
+  elif start_step is not None:
+    raise ValueError("start_step needs start_from: the run whose checkpoint to start from")
   return Loop(agents.make_agent, config, workdir, seeds, progress, seed_exec).run()

@@ -401,6 +401,51 @@ def test_a_packed_stage1_checkpoint_whose_data_is_not_reproduced_is_refused(tmp_
   assert export.load_agent(tmp_path / "packed").params is not None
 
 
+def test_a_run_started_from_another_runs_stage1_checkpoint_trains_its_own_config(tmp_path):
+  """bin/train.py --start_from: a Stage 2 variant begins at the end of another run's Stage 1, under its own
+  config; it records where it came from and what changed, the source stays as it was, and the same command
+  resumes it."""
+  c = _tiny()
+  t = _loop(c, tmp_path / "src")
+  try:
+    _run_stages(t, STAGE1)
+    assert t.host["stage"] == lfa_agent.STAGE_JOINT
+    stage1_params = jax.device_get(t.state.params)
+  finally:
+    _close(t)
+  src, dest = tmp_path / "src", tmp_path / "variant"
+  src_steps, src_recs = _steps(src), layout.read_metrics(src)
+  variant = _tiny(**{"loss.policy_coef": 3.0})
+  seen = {}
+  original = loop.Loop._run_stage
+
+  def spy(self, stage, stop, bar):  # the params the variant's Stage 2 starts from
+    seen.setdefault("params", jax.device_get(self.state.params))
+    return original(self, stage, stop, bar)
+  loop.Loop._run_stage = spy
+  try:
+    summary = loop.train(variant, str(dest), progress=False, start_from=str(src))
+  finally:
+    loop.Loop._run_stage = original
+  assert summary["env_steps"] == 3072 and summary["stage"] == loop.DONE
+  for a, b in zip(jax.tree_util.tree_leaves(stage1_params), jax.tree_util.tree_leaves(seen["params"])):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  record = json.loads((dest / layout.FORKED_FROM_FILE).read_text())
+  assert record["step"] == src_steps[1] and record["env_steps"] == 1024 and record["stage"] == lfa_agent.STAGE_JOINT
+  assert record["changes"] == {"loss.policy_coef": {"from": 0.1, "to": 3.0}}
+  assert json.loads((dest / "config.json").read_text())["loss"]["policy_coef"] == 3.0
+  recs = layout.read_metrics(dest)
+  assert recs[:len(src_recs)] == src_recs and any("ppo/loss" in r for r in recs[len(src_recs):])
+  assert _steps(src) == src_steps and layout.read_metrics(src) == src_recs
+  assert loop.train(variant, str(dest), progress=False, start_from=str(src))["env_steps"] == 3072
+  with pytest.raises(ckpt_lib.CheckpointError, match="was started from checkpoint"):
+    loop.train(variant, str(dest), progress=False, start_from=str(src), start_step=src_steps[1] + 1)
+  with pytest.raises(ckpt_lib.CheckpointError, match="does not match this config"):
+    loop.train(_tiny(**{"net.latent_dim": 6}), str(tmp_path / "other"), progress=False, start_from=str(src))
+  with pytest.raises(ckpt_lib.CheckpointError, match="no checkpoint 99"):
+    loop.train(variant, str(tmp_path / "third"), progress=False, start_from=str(src), start_step=99)
+
+
 class _NoBar:
   def update(self, n):
     pass
