@@ -7,7 +7,7 @@
   python bin/train.py --config configs/experiment.py:smoke --workdir runs/smoke5 --seeds 0,42,123,456,789
   # a Stage 2 variant from another run's checkpoint (here the one at the end of its Stage 1)
   python bin/train.py --config configs/experiment.py:takecover,cpu --workdir runs/tc_pc --start_from runs/tc \
-      --start_step 3 --config.loss.policy_coef=30
+      --start_step 3 --config.loss.policy_coef=50
 
 Running again with the same workdir resumes from its latest intact checkpoint. A mistake
 (a config value out of range, an unknown config key, an unusable workdir) is one
