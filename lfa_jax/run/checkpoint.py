@@ -49,6 +49,8 @@ CHECKPOINT_DIR = "checkpoints"
 # Where `restore_intact` moves checkpoints that failed their integrity check.
 QUARANTINE_DIR = "corrupt_checkpoints"
 INTEGRITY_ITEM = "integrity"
+# The checkpoint item (and digest key) of the replay; bin/pack.py leaves it out.
+REPLAY_ITEM = "replay"
 BEST_METRIC = "eval_return"
 # Config fields that may change between a run and its resumption.
 RESUMABLE_CHANGES = ("train.total_steps", "log.checkpoint_every", "log.pretrain_checkpoint_every", "log.keep",
@@ -297,8 +299,8 @@ class Checkpointer:
         "host": ocp.args.JsonSave(dict(host)),
     }
     if replay is not None:
-      items["replay"] = ocp.args.StandardSave(dict(replay))
-      integrity["replay"] = tree_digest(dict(replay))
+      items[REPLAY_ITEM] = ocp.args.StandardSave(dict(replay))
+      integrity[REPLAY_ITEM] = tree_digest(dict(replay))
     items[INTEGRITY_ITEM] = ocp.args.JsonSave(integrity)
     metrics = None if eval_return is None else {BEST_METRIC: float(eval_return)}
     self.manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics, force=True)
@@ -318,9 +320,9 @@ class Checkpointer:
     target = serialization.to_state_dict(jax.device_get(target_state))
     item_dir = self.directory / str(step)
     items = {"state": ocp.args.StandardRestore(target), "host": ocp.args.JsonRestore()}
-    has_replay = (item_dir / "replay").exists()
+    has_replay = (item_dir / REPLAY_ITEM).exists()
     if with_replay and has_replay:
-      items["replay"] = ocp.args.StandardRestore()
+      items[REPLAY_ITEM] = ocp.args.StandardRestore()
     has_integrity = (item_dir / INTEGRITY_ITEM).exists()
     if has_integrity:
       items[INTEGRITY_ITEM] = ocp.args.JsonRestore()
@@ -332,12 +334,12 @@ class Checkpointer:
       raise CheckpointError(
           f"checkpoint {step} ({item_dir}) is corrupt or does not match this config ({type(e).__name__}: {e}). "
           f"{fix}") from e
-    replay = restored["replay"] if (with_replay and has_replay) else None
+    replay = restored[REPLAY_ITEM] if (with_replay and has_replay) else None
     if has_integrity:
       want = restored[INTEGRITY_ITEM]
       got = {"state": tree_digest(restored["state"]), "host": json_digest(dict(restored["host"]))}
-      if replay is not None and "replay" in want:
-        got["replay"] = tree_digest(dict(replay))
+      if replay is not None and REPLAY_ITEM in want:
+        got[REPLAY_ITEM] = tree_digest(dict(replay))
       bad = sorted(k for k in got if want.get(k) != got[k])
       if bad:
         raise CheckpointError(f"checkpoint {step} ({item_dir}) is corrupt: the sha256 of its {' and '.join(bad)} "

@@ -136,9 +136,6 @@ def load_params(workdir: str | os.PathLike, index: int = 0, step: Optional[int] 
 
 # ----------------------------------------------------------------------------- packing a run for a commit
 
-REPLAY_ITEM = "replay"
-
-
 def _dir_bytes(path: Path) -> int:
   return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
@@ -188,8 +185,8 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = F
     left = set()
     if folder in keep:  # a checkpoints/ folder: the steps not kept
       left = {n for n in names if n.isdigit() and n not in keep[folder]}
-    elif folder.parent in keep and REPLAY_ITEM in names:  # checkpoints/<n>/: its replay
-      left = {REPLAY_ITEM}
+    elif folder.parent in keep and ckpt_lib.REPLAY_ITEM in names:  # checkpoints/<n>/: its replay
+      left = {ckpt_lib.REPLAY_ITEM}
     left |= {n for n in names if n == ckpt_lib.QUARANTINE_DIR}
     dropped += sum(_dir_bytes(folder / n) if (folder / n).is_dir() else (folder / n).stat().st_size for n in left)
     return left

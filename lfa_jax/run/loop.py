@@ -240,7 +240,7 @@ class Loop:
       return
     rebuilt = self.agent.regenerate_replay(self.env_steps)
     if rebuilt is not None:
-      want = self.checkpointer.saved_digests(step).get("replay")
+      want = self.checkpointer.saved_digests(step).get(ckpt_lib.REPLAY_ITEM)
       got = ckpt_lib.tree_digest({f"seed_{s}": r for s, r in zip(self.seeds, rebuilt)})
       if got == want:
         log.info("checkpoint %d has no replay: rebuilt it by collecting its %d steps again (sha256 matches the "
