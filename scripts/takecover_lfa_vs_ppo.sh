@@ -9,7 +9,10 @@
 # Across machines: stop it with SIGTERM (it saves a checkpoint), then
 #   python bin/pack.py --workdir runs/tc_vs_ppo --out results/takecover/vs_ppo_stack/resume
 # and commit that folder (no replay: about 9 MB a seed and checkpoint). On the next machine, copy it
-# back to runs/tc_vs_ppo and run this script again with the same STEPS and VARIANTS.
+# back to runs/tc_vs_ppo and run this script again with the same STEPS and VARIANTS. The seeds of a
+# variant train in lockstep, so a stop lands in the same stage for all five: in Stage 1 nothing is
+# lost (its random data is collected again and checked against the checkpoint's digest, and Stage 1
+# saves every 100 updates); in Stage 2 the replay is refilled from scratch, which the run records.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 workdir=${1:-runs/tc_vs_ppo}
@@ -18,7 +21,8 @@ steps=${STEPS:-50000}
 variants=${VARIANTS:-joint,ppo_stack}
 python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants "$variants" \
   --seeds 0,42,123,456,789 --workdir "$workdir" --noprogress \
-  --config.train.total_steps="$steps" --config.eval.every=$((steps / 10))
+  --config.train.total_steps="$steps" --config.eval.every=$((steps / 10)) \
+  --config.log.pretrain_checkpoint_every=100
 for v in ${variants//,/ }; do
   python bin/evaluate.py --workdir "$workdir/$v" --all_seeds --policy greedy --episodes 100
   if [[ $v == joint ]]; then
