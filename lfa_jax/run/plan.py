@@ -316,16 +316,25 @@ def report(config, timings: Timings, est: dict) -> str:
   t = config.train
   size = t.num_envs * t.rollout_len
   row = lambda name, s, note="": f"  {name:34s} {s:10.1f} s  {_hms(s):>10s}  {note}"
+  algo = config.get("algo", "lfa")
+  what = f"variant {config.variant}" if algo == "lfa" else f"baseline {algo}"
   lines = [
       f"net.compute_dtype {config.net.compute_dtype} -> {timings.compute_dtype}, conv_impl {config.net.conv_impl}, "
-      f"variant {config.variant}",
+      f"{what}",
       "",
-      f"Stage 1 ({t.pretrain_steps:,} random steps, {t.pretrain_epochs} epochs x {est['pretrain_batches_per_epoch']} "
-      f"batches of {t.rep_batch})",
-      row("collection", est["collect_s"], "" if timings.random_chunk_s is not None else timings.env_note),
-      row("pre-training", est["pretrain_s"], f"{timings.pretrain_ms:.0f} ms a step"),
-      row("Stage 1 total", est["stage1_s"]),
-      "",
+  ]
+  if algo == "lfa":
+    lines += [
+        f"Stage 1 ({t.pretrain_steps:,} random steps, {t.pretrain_epochs} epochs x "
+        f"{est['pretrain_batches_per_epoch']} batches of {t.rep_batch})",
+        row("collection", est["collect_s"], "" if timings.random_chunk_s is not None else timings.env_note),
+        row("pre-training", est["pretrain_s"], f"{timings.pretrain_ms:.0f} ms a step"),
+        row("Stage 1 total", est["stage1_s"]),
+        "",
+    ]
+  else:
+    lines += [f"Stage 1: none ({algo} trains on frame stacks from the first step)", ""]
+  lines += [
       f"Stage 2 ({est['stage2_steps']:,} steps: {est['rollouts']} rollouts of {size}, "
       f"{est['rep_updates']} representation updates at rep_every {t.rep_every})",
       row("rollouts (env + acting)", est["rollout_s"],

@@ -61,6 +61,9 @@ def test_ppo_stack_has_no_stage1_and_no_representation_updates():
   assert (est["rollouts"], est["rep_updates"], est["rep_s"]) == (98, 0, 0.0)
   assert est["ppo_s"] == pytest.approx(98 * 0.3)
   assert est["total_s"] == pytest.approx(est["rollout_s"] + est["ppo_s"] + est["eval_s"])
+  text = plan.report(c, TIMINGS, est)
+  assert "baseline ppo_stack" in text and "Stage 1: none" in text
+  assert "variant" not in text and "Stage 1 total" not in text
 
 
 def test_sac_stack_is_refused_with_a_clear_error():
