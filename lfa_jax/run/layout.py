@@ -230,10 +230,9 @@ def fork(src: str | os.PathLike, dest: str | os.PathLike, config, step: Optional
   checkpointer = ckpt_lib.Checkpointer(src, create=False)
   try:
     step = checkpointer.latest_step() if step is None else int(step)
-    if step is None or step not in checkpointer.all_steps():
-      raise ckpt_lib.CheckpointError(f"no checkpoint {step} in {checkpointer.directory}; "
-                                     f"have {checkpointer.all_steps()}")
-    host = checkpointer.restore_host(step)
+    if step is None:
+      raise ckpt_lib.CheckpointError(f"no checkpoints in {checkpointer.directory}: nothing to start from")
+    host = checkpointer.restore_host(step)  # names the checkpoints there if `step` is not one of them
   finally:
     checkpointer.close()
   ckpt_lib.check_algo(host, config.get("algo", ckpt_lib.DEFAULT_ALGO), src)

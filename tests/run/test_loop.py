@@ -442,7 +442,7 @@ def test_a_run_started_from_another_runs_stage1_checkpoint_trains_its_own_config
     loop.train(variant, str(dest), progress=False, start_from=str(src), start_step=src_steps[1] + 1)
   with pytest.raises(ckpt_lib.CheckpointError, match="does not match this config"):
     loop.train(_tiny(**{"net.latent_dim": 6}), str(tmp_path / "other"), progress=False, start_from=str(src))
-  with pytest.raises(ckpt_lib.CheckpointError, match="no checkpoint 99"):
+  with pytest.raises(ckpt_lib.CheckpointError, match="no checkpoint at step 99"):
     loop.train(variant, str(tmp_path / "third"), progress=False, start_from=str(src), start_step=99)
 
 
