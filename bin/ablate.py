@@ -34,13 +34,18 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Parent folder: one subfolder pe
 _SEED_EXEC = flags.DEFINE_enum("seed_exec", None, list(config_lib.SEED_EXECS),
                                "How the seed axis runs (default: the config's train.seed_exec).")
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
+_STOP_AFTER = flags.DEFINE_enum("stop_after", None, list(ablate.STOP_STAGES),
+                                "Stop an LFA variant (checkpoint saved, exit status 1) when this stage ends, e.g. "
+                                "'pretrain' to end a session where a resume on another machine loses nothing; "
+                                "the same command without it resumes.")
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   logging.set_verbosity(logging.INFO)
-  return ablate.run(_CONFIG.value, _VARIANTS.value, _SEEDS.value, _WORKDIR.value, _PROGRESS.value, _SEED_EXEC.value)
+  return ablate.run(_CONFIG.value, _VARIANTS.value, _SEEDS.value, _WORKDIR.value, _PROGRESS.value, _SEED_EXEC.value,
+                    _STOP_AFTER.value)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@
   python bin/train.py --config configs/experiment.py:takecover,cpu --workdir runs/tc_pc --start_from runs/tc \
       --start_step 3 --config.loss.policy_coef=50
 
-Running again with the same workdir resumes from its latest intact checkpoint. A mistake
+Running again with the same workdir resumes from its latest intact checkpoint (`--stop_after
+pretrain` ends a session at the end of LFA's Stage 1, where a resume on a fresh machine from a
+packed workdir rebuilds everything: bin/pack.py). A mistake
 (a config value out of range, an unknown config key, an unusable workdir) is one
 `error: ...` line and exit status 2.
 """
@@ -28,6 +30,8 @@ _START_FROM = flags.DEFINE_string("start_from", None, "Begin a new workdir at a 
 _START_STEP = flags.DEFINE_integer("start_step", None, "The checkpoint of --start_from (default: its latest).")
 _SEED_EXEC = flags.DEFINE_enum("seed_exec", None, ["auto", "vmap", "map", "loop"],
                                "How updates run over the seeds (default: config.train.seed_exec).")
+_STOP_AFTER = flags.DEFINE_string("stop_after", None, "Save and stop when this stage ends (LFA: collect, pretrain); "
+                                  "the same command without it resumes (the summary printed says stopped_after).")
 
 
 def main(argv):
@@ -35,7 +39,8 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   logging.set_verbosity(logging.INFO)
   summary = loop.train(_CONFIG.value, _WORKDIR.value, seeds=cli.int_list(_SEEDS), progress=_PROGRESS.value,
-                       seed_exec=_SEED_EXEC.value, start_from=_START_FROM.value, start_step=_START_STEP.value)
+                       seed_exec=_SEED_EXEC.value, start_from=_START_FROM.value, start_step=_START_STEP.value,
+                       stop_after=_STOP_AFTER.value)
   print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()})
 
 

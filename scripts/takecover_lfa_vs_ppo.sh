@@ -13,14 +13,17 @@
 # variant train in lockstep, so a stop lands in the same stage for all five: in Stage 1 nothing is
 # lost (its random data is collected again and checked against the checkpoint's digest, and Stage 1
 # saves every 100 updates); in Stage 2 the replay is refilled from scratch, which the run records.
+# STOP_AFTER=pretrain stops LFA's seeds when their Stage 1 ends (exit status 1 from bin/ablate.py),
+# the last point where a resume on a fresh machine loses nothing; without it the run goes on.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 workdir=${1:-runs/tc_vs_ppo}
 out=${2:-results/takecover/vs_ppo_stack}
 steps=${STEPS:-50000}
 variants=${VARIANTS:-joint,ppo_stack}
+stop_after=${STOP_AFTER:+--stop_after=$STOP_AFTER}
 python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants "$variants" \
-  --seeds 0,42,123,456,789 --workdir "$workdir" --noprogress \
+  --seeds 0,42,123,456,789 --workdir "$workdir" --noprogress $stop_after \
   --config.train.total_steps="$steps" --config.eval.every=$((steps / 10)) \
   --config.log.pretrain_checkpoint_every=100
 for v in ${variants//,/ }; do

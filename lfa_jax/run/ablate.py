@@ -30,6 +30,7 @@ from lfa_jax.run import loop
 from lfa_jax.run import seeds as seeds_lib
 
 ABLATE_FILE = "ablate.json"
+STOP_STAGES = ("collect", "pretrain")  # LFA's stages that --stop_after can name
 
 
 def parse_variants(names) -> list[str]:
@@ -60,8 +61,11 @@ def variant_config(base, variant: str):
   return config_lib.validate(c)
 
 
-def train_variant(config, variant: str, seeds, workdir: Path, progress: bool, seed_exec) -> dict:
-  return loop.train(config, str(workdir), seeds, progress=progress, seed_exec=seed_exec)
+def train_variant(config, variant: str, seeds, workdir: Path, progress: bool, seed_exec,
+                  stop_after: Optional[str] = None) -> dict:
+  # A baseline has one stage: stop_after names LFA's stages and leaves a baseline to run on.
+  stop = stop_after if config.get("algo", "lfa") == "lfa" else None
+  return loop.train(config, str(workdir), seeds, progress=progress, seed_exec=seed_exec, stop_after=stop)
 
 
 def finished(workdir: Path, config) -> bool:
@@ -74,12 +78,16 @@ def finished(workdir: Path, config) -> bool:
 
 
 def run(base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool = True,
-        seed_exec: Optional[str] = None) -> int:
+        seed_exec: Optional[str] = None, stop_after: Optional[str] = None) -> int:
   """Trains every variant of `base` on `seeds` under `workdir` (module docstring); returns the exit status.
 
   Bad variants, seeds or configs raise ValueError before anything trains (a variant's training
-  error is raised with its name in front). Returns 1 when a signal stopped a variant, else 0.
+  error is raised with its name in front). `stop_after`: an LFA stage ('collect', 'pretrain');
+  an LFA variant stops when it ends (the baselines, which have no such stage, are not stopped).
+  Returns 1 when a signal or `stop_after` stopped a variant, else 0.
   """
+  if stop_after is not None and stop_after not in STOP_STAGES:
+    raise ValueError(f"stop_after must be one of {STOP_STAGES} (LFA's stages before the last), got {stop_after!r}")
   variants = parse_variants(variants)
   seeds = seeds_lib.check_seeds(seeds)
   configs = {v: variant_config(base, v) for v in variants}
@@ -100,7 +108,7 @@ def run(base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool 
     print(f"{variant}: seeds {seeds} in {folder}", flush=True)
     tick = time.perf_counter()
     try:
-      summary = train_variant(config, variant, seeds, folder, progress, seed_exec)
+      summary = train_variant(config, variant, seeds, folder, progress, seed_exec, stop_after)
     except ckpt_lib.CheckpointError as e:
       raise ckpt_lib.CheckpointError(f"{variant}: {e}") from e
     except ValueError as e:
@@ -111,7 +119,10 @@ def run(base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool 
     print(f"{variant}: {summary['env_steps']} steps per seed, wall {summary['wall_s']:.0f} s, "
           f"last eval {summary['last_eval']}", flush=True)
     if summary.get("stopped"):
-      print("stopped by a signal; run the same command again to resume", file=sys.stderr)
+      why = f"after stage {summary['stopped_after']}" if summary.get("stopped_after") else "by a signal"
+      print(f"{variant}: stopped {why}; run the same command again to resume"
+            + (" (without --stop_after to go on past that stage)" if summary.get("stopped_after") else ""),
+            file=sys.stderr)
       return 1
   ckpt_lib.write_json_atomic(record_path, record, default=str)
   print(f"done: python bin/report.py {root}")

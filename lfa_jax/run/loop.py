@@ -10,7 +10,9 @@ and evaluates its policy. The loop owns everything around that, written once:
   and at the end of training; a checkpoint every `log.checkpoint_every` env steps
   (`log.pretrain_checkpoint_every` updates in a stage counted in updates), after
   every evaluation and at the end of every stage;
-* SIGINT / SIGTERM: a checkpoint, then a clean return;
+* SIGINT / SIGTERM: a checkpoint, then a clean return; the same after a named stage
+  (`stop_after`), so a run that spans several sessions can stop where its resume loses
+  nothing (say, the end of LFA's Stage 1);
 * logs: each seed's metrics.jsonl (episode returns included), cut back to the
   restored checkpoint on resume; summary.json;
 * checkpoints: the stacked state, the host counters of the loop and the agent,
@@ -151,7 +153,8 @@ class Loop:
   """Runs one agent's stages in one workdir; see the module docstring."""
 
   def __init__(self, make_agent: Callable[[Any, Sequence[int], str], Agent], config, workdir: str,
-               seeds: Optional[Sequence[int]] = None, progress: bool = True, seed_exec: Optional[str] = None):
+               seeds: Optional[Sequence[int]] = None, progress: bool = True, seed_exec: Optional[str] = None,
+               stop_after: Optional[str] = None):
     config_lib.validate(config)
     self.seeds = seeds_lib.check_seeds([int(config.seed)] if seeds is None else seeds)
     config = hardware.resolve_config(config, workdir)  # before the networks and config.json
@@ -173,6 +176,10 @@ class Loop:
     try:
       self.state = self.agent.init_state()
       self._stages = list(self.agent.stages())
+      names = [st.name for st in self._stages]
+      if stop_after is not None and stop_after not in names:
+        raise ValueError(f"stop_after {stop_after!r} is not a stage of {self.agent.algo}; its stages are {names}")
+      self.stop_after = stop_after
       dirs = [layout.seed_dir(self.workdir, s) for s in self.seeds]
       ckpt_lib.check_writable(self.workdir, self.workdir / ckpt_lib.CHECKPOINT_DIR, *dirs)
       ckpt_lib.write_config(self.workdir, self.config)
@@ -377,6 +384,7 @@ class Loop:
     from tqdm import tqdm
     cfg = self.config
     desc = f"{self._variant()} x{len(self.seeds)}" if len(self.seeds) > 1 else None
+    stopped_after = None
     with StopFlag() as stop, tqdm(total=int(cfg.train.total_steps), initial=self.env_steps, unit="step",
                                   disable=not self.progress, dynamic_ncols=True, smoothing=0.05, desc=desc) as bar:
       try:
@@ -387,12 +395,17 @@ class Loop:
           if not self._run_stage(stage, stop, bar):
             break
           bar.set_postfix_str(f"{stage.name} done")
+          if stage.name == self.stop_after and self.host["stage"] != DONE:  # _finish saved a checkpoint
+            stopped_after = stage.name
+            log.info("stage %s finished at env step %d: stopping as asked (stop_after); the same command "
+                     "without it resumes at stage %s", stage.name, self.env_steps, self.host["stage"])
+            break
         if stop.set:
           self.save()
         summary = self.write_summary()
       finally:
         self._close()
-    return dict(summary, stopped=stop.set)
+    return dict(summary, stopped=stop.set or stopped_after is not None, stopped_after=stopped_after)
 
   def _close(self) -> None:
     try:
@@ -407,12 +420,14 @@ class Loop:
 
 def train(config, workdir: str, seeds: Optional[Sequence[int]] = None, progress: bool = True,
           seed_exec: Optional[str] = None, start_from: Optional[str] = None,
-          start_step: Optional[int] = None) -> dict:
+          start_step: Optional[int] = None, stop_after: Optional[str] = None) -> dict:
   """Runs (or resumes) `config` over `seeds` (default: config.seed alone) in `workdir`; returns its summary.
 
   `start_from`: a new workdir begins at checkpoint `start_step` (default: the latest) of that
   run, under `config` (`lfa_jax.run.layout.fork`; the same call again resumes it). A
-  compute_dtype of 'auto' takes the source run's.
+  compute_dtype of 'auto' takes the source run's. `stop_after`: a stage name (LFA: 'collect',
+  'pretrain', 'joint'); the run saves and returns when that stage ends, with `stopped` and
+  `stopped_after` set in the summary (a run already past it just continues).
   """
   from lfa_jax import agents
   if start_from is not None:
@@ -424,4 +439,4 @@ def train(config, workdir: str, seeds: Optional[Sequence[int]] = None, progress:
              ", ".join(f"{k} {v['from']!r} -> {v['to']!r}" for k, v in record["changes"].items()) or "none")
   elif start_step is not None:
     raise ValueError("start_step needs start_from: the run whose checkpoint to start from")
-  return Loop(agents.make_agent, config, workdir, seeds, progress, seed_exec).run()
+  return Loop(agents.make_agent, config, workdir, seeds, progress, seed_exec, stop_after).run()

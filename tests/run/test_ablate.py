@@ -36,6 +36,14 @@ def test_bad_variants_fail_before_anything_trains(tmp_path, capsys, variants, se
   assert not list((tmp_path / "w").glob("*/seed_*"))
 
 
+def test_stop_after_names_one_of_lfas_earlier_stages(tmp_path, capsys):
+  base = presets.load_config_file(f"{ROOT / 'configs' / 'experiment.py'}:smoke")
+  status = cli.call(ablate.run, base, ["joint"], SEEDS.split(","), str(tmp_path / "w"), False, None, "joint")
+  assert status == 2
+  assert "stop_after must be one of ('collect', 'pretrain')" in capsys.readouterr().err
+  assert not list((tmp_path / "w").glob("*/seed_*"))
+
+
 def test_a_baseline_config_as_the_experiment_is_refused(tmp_path):
   r = _ablate("--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke,ppo_stack", "--workdir", str(tmp_path),
               "--variants", "ppo_stack")

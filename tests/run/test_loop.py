@@ -401,6 +401,36 @@ def test_a_packed_stage1_checkpoint_whose_data_is_not_reproduced_is_refused(tmp_
   assert export.load_agent(tmp_path / "packed").params is not None
 
 
+def test_stop_after_pretrain_ends_at_stage1_and_a_packed_copy_finishes_the_run(tmp_path, caplog):
+  """stop_after='pretrain' saves at the end of Stage 1 and returns; a packed copy of that workdir (no replay, as
+  committed between sessions) resumes on its own: its replay is collected again and matches, Stage 2 runs."""
+  c = _tiny()
+  with pytest.raises(ValueError, match=r"stop_after 'stage1' is not a stage of lfa; its stages are "
+                                       r"\['collect', 'pretrain', 'joint'\]"):
+    loop.train(c, str(tmp_path / "bad"), progress=False, stop_after="stage1")
+  assert not ckpt_lib.has_checkpoint(tmp_path / "bad")
+  wd = tmp_path / "run"
+  summary = loop.train(c, str(wd), progress=False, stop_after=lfa_agent.STAGE_PRETRAIN)
+  assert summary["stopped"] and summary["stopped_after"] == "pretrain"
+  assert summary["stage"] == lfa_agent.STAGE_JOINT and summary["env_steps"] == c.train.pretrain_steps
+  recs = layout.read_metrics(wd)
+  assert [r["pretrain/epoch"] for r in recs if "pretrain/epoch" in r] == [1]
+  assert not any("ppo/loss" in r for r in recs)
+  assert _latest_host(wd)["stage"] == lfa_agent.STAGE_JOINT
+  layout.pack(wd, tmp_path / "packed")
+  assert not _dirs_named(tmp_path / "packed", "replay")
+  with caplog.at_level("INFO"):
+    done = loop.train(c, str(tmp_path / "packed"), progress=False)
+  assert "rebuilt it" in caplog.text
+  assert done["stage"] == loop.DONE and done["env_steps"] >= c.train.total_steps
+  assert not done["stopped"] and done["stopped_after"] is None
+  host = _latest_host(tmp_path / "packed")
+  assert host["replay_rebuilt"] == [c.train.pretrain_steps] and "replay_dropped" not in host
+  assert any("ppo/loss" in r for r in layout.read_metrics(tmp_path / "packed"))
+  # A run already past the stage named goes on.
+  assert not loop.train(c, str(wd), progress=False, stop_after=lfa_agent.STAGE_PRETRAIN)["stopped"]
+
+
 def test_a_run_started_from_another_runs_stage1_checkpoint_trains_its_own_config(tmp_path):
   """bin/train.py --start_from: a Stage 2 variant begins at the end of another run's Stage 1, under its own
   config; it records where it came from and what changed, the source stays as it was, and the same command
