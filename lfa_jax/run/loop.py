@@ -13,8 +13,9 @@ and evaluates its policy. The loop owns everything around that, written once:
 * SIGINT / SIGTERM: a checkpoint, then a clean return; the same after a named stage
   (`stop_after`), so a run that spans several sessions can stop where its resume loses
   nothing (say, the end of LFA's Stage 1);
-* logs: each seed's metrics.jsonl (episode returns included), cut back to the
-  restored checkpoint on resume; summary.json;
+* logs: each seed's metrics.jsonl (episode returns included, and the machine's load
+  average as `time/load_avg`), cut back to the restored checkpoint on resume;
+  summary.json, with every (re)start's env step, stage, machine and time (`starts`);
 * checkpoints: the stacked state, the host counters of the loop and the agent,
   every seed's numpy Generator and replay (`lfa_jax.run.checkpoint`, atomic, verified);
 * the workdir layout of `lfa_jax.run.layout`.
@@ -26,6 +27,7 @@ a start that fails there leaves the workdir as it was.
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import time
 from pathlib import Path
@@ -144,6 +146,13 @@ class StopFlag:
       signal.signal(sig, old)
 
 
+def _load_avg() -> Optional[float]:
+  try:
+    return round(os.getloadavg()[0], 2)
+  except (AttributeError, OSError):  # not on every platform
+    return None
+
+
 def due(before: int, after: int, every: int) -> bool:
   """Whether a multiple of `every` lies in (before, after]."""
   return every > 0 and after // every > before // every
@@ -195,6 +204,10 @@ class Loop:
       if restored is not None:
         self._restore(*restored)
       resume_step = None if restored is None else self.env_steps
+      # Where and when each (re)start ran: a run that spans sessions may move between machines.
+      self.host["starts"] = list(self.host.get("starts", [])) + [{
+          "env_steps": self.env_steps, "stage": self.host["stage"], "machine": self.config.log.machine,
+          "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}]
       for i, d in enumerate(dirs):
         records = None if restored is None else self.host["per_seed"][i].get("metrics_records")
         self.logs.append(metrics_lib.MetricsWriter(d, self.config.log.tensorboard, resume_step=resume_step,
@@ -310,7 +323,7 @@ class Loop:
                "env_name": self.config.env_name, "seeds": self.seeds, "seed_exec": self.seed_exec,
                "backend": jax.default_backend(), "env_steps": self.env_steps,
                "total_steps": int(self.config.train.total_steps), "stage": self.host["stage"],
-               "wall_s": self.wall_s(),
+               "wall_s": self.wall_s(), "starts": self.host.get("starts", []),
                "last_eval": {str(s): h["last_eval"] for s, h in zip(self.seeds, self.host["per_seed"])},
                "best_eval": {str(s): h["best_eval"] for s, h in zip(self.seeds, self.host["per_seed"])}}
     ckpt_lib.write_json_atomic(self.workdir / layout.SUMMARY_FILE, summary)
@@ -326,7 +339,15 @@ class Loop:
   def _book(self, out: StepOut) -> None:
     """Counts a step's env steps, adds the episodes it finished to each seed's record, writes them."""
     self.host["env_steps"] += int(out.steps)
-    records = [dict(m, wall_s=self.wall_s()) if m and out.steps else dict(m) for m in out.metrics]
+    load = _load_avg()
+    records = []
+    for m in out.metrics:
+      r = dict(m)
+      if m and out.steps:
+        r["wall_s"] = self.wall_s()
+      if m and load is not None:
+        r["time/load_avg"] = load  # the machine's 1-minute load average: how shared the cores were
+      records.append(r)
     for i, episodes in enumerate(out.episodes):
       if episodes:
         self.host["per_seed"][i]["episodes"] += len(episodes)

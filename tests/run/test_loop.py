@@ -426,6 +426,10 @@ def test_stop_after_pretrain_ends_at_stage1_and_a_packed_copy_finishes_the_run(t
   assert not done["stopped"] and done["stopped_after"] is None
   host = _latest_host(tmp_path / "packed")
   assert host["replay_rebuilt"] == [c.train.pretrain_steps] and "replay_dropped" not in host
+  # Each start is on the record: the first at step 0 in Stage 1, the resume at the end of it.
+  assert [(s["env_steps"], s["stage"]) for s in done["starts"]] == [(0, "collect"), (c.train.pretrain_steps, "joint")]
+  assert all(s["machine"] and s["time"] for s in host["starts"])
+  assert all(r["time/load_avg"] >= 0 for r in layout.read_metrics(tmp_path / "packed") if "ppo/loss" in r)
   assert any("ppo/loss" in r for r in layout.read_metrics(tmp_path / "packed"))
   # A run already past the stage named goes on.
   assert not loop.train(c, str(wd), progress=False, stop_after=lfa_agent.STAGE_PRETRAIN)["stopped"]
