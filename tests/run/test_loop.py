@@ -302,7 +302,7 @@ def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
   assert t2.agent.host["pretrain_updates"] == updates
   for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  strip = lambda rs: [{k: v for k, v in r.items() if not k.endswith("_s")} for r in rs]
+  strip = lambda rs: [{k: v for k, v in r.items() if not (k.endswith("_s") or k.startswith("time/"))} for r in rs]
   assert strip(layout.read_metrics(tmp_path / "run")) == strip(layout.read_metrics(tmp_path / "ref"))
   assert [r["pretrain/epoch"] for r in layout.read_metrics(tmp_path / "run") if "pretrain/epoch" in r] == [1, 2]
 
