@@ -40,6 +40,8 @@ What lost (kept out of layers.py; numbers are ratios to the variant kept, same r
     memory before the add, 1.3-1.5x slower than input-side im2col for ConvDown; for ConvUp the output-side
     forward ("mirror") was 1.5x slower in the network than the block-grid conv kept, equal in isolation.
   * splitting the weight-gradient contraction (batched dot + sum): 2-5x slower.
+  * the float32 products in numpy (OpenBLAS) through jax.pure_callback: the rep update 3.1-3.2x slower
+    (bin/bench_blas_callback.py, 2-core AMD EPYC without native bf16).
   * concatenating patches on the channel axis: 2-3x slower than a stack on axis -2 + reshape.
   * float32 for the first / last layer only, in bf16 mode: no gain.
 """
