@@ -21,8 +21,9 @@ import time
 import numpy as np
 import jax
 import jax.numpy as jnp
-from absl import app, flags
+from absl import flags
 
+from lfa_jax import cli
 from lfa_jax.nets import layers
 from lfa_jax.nets import networks as nets
 
@@ -104,4 +105,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)
