@@ -10,8 +10,9 @@ numpy's sgemm reached 105 to 155 (2-core AMD EPYC, AVX2). This times the represe
 
 Measured on that EPYC beside a training run (load average 2 to 4; ratios are the robust part):
 xla 7.27 to 8.09 s, numpy callbacks 19.5 to 27.2 s: 3.1x and 3.2x slower in two runs (3 and 2 calls
-each; the gradients agree to a relative L2 difference of 3e-3), so the path was not kept (where the
-time goes inside the callbacks was not measured further).
+each); alone on the machine (load 2.3, one call each) 3.68 against 10.72 s, 2.9x. The gradients agree
+to a relative L2 difference of 3e-3. The path was not kept (where the time goes inside the callbacks
+was not measured further).
 """
 
 import os
@@ -26,6 +27,7 @@ from absl import flags
 from lfa_jax import cli
 from lfa_jax.nets import layers
 from lfa_jax.nets import networks as nets
+from lfa_jax.run import bench
 
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed calls of each path, alternated.")
 _BATCH = flags.DEFINE_integer("batch", 256, "Batch size.")
@@ -63,22 +65,7 @@ def main(argv):
   act = jnp.asarray(rng.integers(0, 3, b).astype(np.int32))
   eps = jnp.asarray(rng.normal(size=(b, 32)).astype(np.float32))
 
-  def vae_loss(p, o):
-    mu, logvar = nets.encode(p, o)
-    logits = nets.decode_logits(p, mu + jnp.exp(0.5 * logvar) * eps)
-    x = nets.preprocess(o, p.spec)
-    bce = jnp.sum(jnp.maximum(logits, 0) - logits * x + jnp.log1p(jnp.exp(-jnp.abs(logits))), axis=(1, 2, 3))
-    kl = -0.5 * jnp.sum(1 + logvar - mu ** 2 - jnp.exp(logvar), -1)
-    return jnp.mean(bce + 0.5 * kl), mu
-
-  def rep_loss(p, o, o1, orr, a):
-    loss, mu = vae_loss(p, o)
-    target = jax.lax.stop_gradient(nets.encode(p, o1)[0])
-    pred = jnp.mean((nets.predict(p, mu, a) - target) ** 2)
-    mu_r = nets.encode(p, orr)[0]
-    dist = nets.policy(p, nets.policy_input(p.spec, mu_r, mu_r))
-    return loss + pred - 0.1 * jnp.mean(nets.log_prob(dist, a))
-
+  _, rep_loss = bench.representation_losses(eps)
   args = (params, obs[0], obs[1], obs[2], act)
   f_xla = jax.jit(jax.grad(rep_loss)).lower(*args).compile()
   orig = layers._mm, layers._rows_t_mm

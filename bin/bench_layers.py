@@ -40,7 +40,7 @@ What lost (kept out of layers.py; numbers are ratios to the variant kept, same r
     memory before the add, 1.3-1.5x slower than input-side im2col for ConvDown; for ConvUp the output-side
     forward ("mirror") was 1.5x slower in the network than the block-grid conv kept, equal in isolation.
   * splitting the weight-gradient contraction (batched dot + sum): 2-5x slower.
-  * the float32 products in numpy (OpenBLAS) through jax.pure_callback: the rep update 3.1-3.2x slower
+  * the float32 products in numpy (OpenBLAS) through jax.pure_callback: the rep update 2.9-3.2x slower
     (bin/bench_blas_callback.py, 2-core AMD EPYC without native bf16).
   * concatenating patches on the channel axis: 2-3x slower than a stack on axis -2 + reshape.
   * float32 for the first / last layer only, in bf16 mode: no gain.
@@ -86,6 +86,7 @@ def _child(batch: int, channel: int, paths, what, repeats: int):
 
   from lfa_jax.nets import layers
   from lfa_jax.nets import networks as nets
+  from lfa_jax.run import bench
 
   rng = np.random.default_rng(0)
   b, c = batch, channel
@@ -116,13 +117,7 @@ def _child(batch: int, channel: int, paths, what, repeats: int):
       act = jnp.asarray(rng.integers(0, 3, b).astype(np.int32))
       eps = jnp.asarray(rng.normal(size=(b, 32)).astype(np.float32))
 
-      def vae_loss(p, o, eps=eps):
-        mu, logvar = nets.encode(p, o)
-        logits = nets.decode_logits(p, mu + jnp.exp(0.5 * logvar) * eps)
-        x = nets.preprocess(o, p.spec)
-        bce = jnp.sum(jnp.maximum(logits, 0) - logits * x + jnp.log1p(jnp.exp(-jnp.abs(logits))), axis=(1, 2, 3))
-        kl = -0.5 * jnp.sum(1 + logvar - mu ** 2 - jnp.exp(logvar), -1)
-        return jnp.mean(bce + 0.5 * kl), mu
+      vae_loss, rep_loss = bench.representation_losses(eps)
 
       if "enc_dec" in what:
         add("encoder", path, jax.grad(lambda p, o: jnp.sum(nets.encode(p, o)[0] ** 2)), params, obs[0])
@@ -130,14 +125,6 @@ def _child(batch: int, channel: int, paths, what, repeats: int):
       if "vae" in what:
         add("vae", path, jax.grad(lambda p, o: vae_loss(p, o)[0]), params, obs[0])
       if "rep" in what:
-        def rep_loss(p, o, o1, orr, a):
-          loss, mu = vae_loss(p, o)
-          target = jax.lax.stop_gradient(nets.encode(p, o1)[0])
-          pred = jnp.mean((nets.predict(p, mu, a) - target) ** 2)
-          mu_r = nets.encode(p, orr)[0]
-          dist = nets.policy(p, nets.policy_input(p.spec, mu_r, mu_r))
-          return loss + pred - 0.1 * jnp.mean(nets.log_prob(dist, a))
-
         add("rep", path, jax.grad(rep_loss), params, obs[0], obs[1], obs[2], act)
 
   times = {}
