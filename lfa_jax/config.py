@@ -145,6 +145,9 @@ def default_config() -> ml_collections.ConfigDict:
   c.train.ppo_epochs = 10
   # PPO minibatch size.
   c.train.minibatch = 64
+  # PPO early stop: an update stops at its first minibatch whose approx KL to the acting
+  # policy exceeds 1.5 x target_kl (as in Stable-Baselines3); 0 never stops (the paper's PPO).
+  c.train.target_kl = 0.0
   # Exploration noise std at the start of training (continuous actions only).
   c.train.noise_start = 0.1
   # Exploration noise std at the end of training.
@@ -254,6 +257,7 @@ NUMERIC_RANGES = (
     ("train.rollout_len", "int", 1, None, ""),
     ("train.ppo_epochs", "int", 1, None, ""),
     ("train.minibatch", "int", 1, None, ""),
+    ("train.target_kl", "float", 0, None, "0: no early stop"),
     ("train.noise_start", "float", 0, None, ""),
     ("train.noise_end", "float", 0, None, ""),
     ("train.replay_capacity", "int", 2, None, ""),

@@ -150,7 +150,7 @@ def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, d
   key, k_perm = jax.random.split(state.key)
   out = rl.ppo_update(loss_fn, make_optimizer(config["optim"]), _group(base, POLICY_GROUP), state.policy_opt_state,
                       k_perm, rollout.x, rollout, lam=loss_cfg["lam"], epochs=train_cfg["ppo_epochs"],
-                      minibatch=train_cfg["minibatch"])
+                      minibatch=train_cfg["minibatch"], target_kl=train_cfg["target_kl"])
   ok = (out.skipped == 0).astype(jnp.int32)  # the update counts as applied only if no minibatch step was skipped
   metrics = dict(out.metrics, **{"nonfinite": 1 - ok, "ppo/advantage_mean": jnp.mean(out.advantages)})
   state = state.replace(params=base.replace(**out.params), policy_opt_state=out.opt_state, key=key,

@@ -111,7 +111,8 @@ def update_step(state: PPOState, rollout: learner_lib.Rollout, config) -> tuple[
   key, k_perm = jax.random.split(state.key)
   out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg), learner_lib.make_optimizer(config["optim"]),
                       state.params, state.opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
-                      epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"])
+                      epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"],
+                      target_kl=train_cfg["target_kl"])
   metrics = dict(out.metrics, **{"ppo/grad_norm": out.grad_norm, "nonfinite": out.skipped,
                                  "ppo/advantage_mean": jnp.mean(out.advantages)})
   state = state.replace(params=out.params, opt_state=out.opt_state, key=key, updates=state.updates + 1,

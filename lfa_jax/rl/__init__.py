@@ -43,15 +43,19 @@ def keep_if(ok: jax.Array, new, old):
   return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
 
 
-def guarded_apply(opt: optax.GradientTransformation, params, opt_state, grads, loss: jax.Array):
+def guarded_apply(opt: optax.GradientTransformation, params, opt_state, grads, loss: jax.Array,
+                  hold: jax.Array | None = None):
   """One `opt` step of `params` (the pytree trained) by `grads`, kept only if `loss` and `grads` are all finite.
 
-  Returns (params, opt_state, ok): the updated ones where ok, the given ones otherwise.
+  `hold` (bool []) holds the step back as well, for a caller that has its own reason
+  to skip it (PPO's early stop). Returns (params, opt_state, ok): the updated ones where
+  ok and not hold, the given ones otherwise; ok says only whether all was finite.
   """
   updates, new_opt_state = opt.update(grads, opt_state, params)
   new_params = optax.apply_updates(params, updates)
   ok = all_finite(loss, grads)
-  return keep_if(ok, new_params, params), keep_if(ok, new_opt_state, opt_state), ok
+  take = ok if hold is None else ok & ~hold
+  return keep_if(take, new_params, params), keep_if(take, new_opt_state, opt_state), ok
 
 
 # ----------------------------------------------------------------------------- PPO
@@ -67,7 +71,7 @@ def gae_targets(rewards: jax.Array, discounts: jax.Array, values: jax.Array, las
 class PPOResult(NamedTuple):
   params: Any            # the trained pytree after the update
   opt_state: Any
-  metrics: dict          # the loss's metrics, averaged over all epochs x minibatches steps
+  metrics: dict          # the loss's metrics, averaged over the epochs x minibatches steps taken
   grad_norm: jax.Array   # f32 []: the global gradient norm, averaged the same way
   skipped: jax.Array     # int32 []: minibatch steps skipped by the non-finite guard
   advantages: jax.Array  # [T, N]
@@ -75,7 +79,8 @@ class PPOResult(NamedTuple):
 
 
 def ppo_update(loss_fn: Callable, opt: optax.GradientTransformation, params, opt_state, key: jax.Array,
-               inputs: jax.Array, rollout, *, lam: float, epochs: int, minibatch: int) -> PPOResult:
+               inputs: jax.Array, rollout, *, lam: float, epochs: int, minibatch: int,
+               target_kl: float = 0.0) -> PPOResult:
   """PPO's update on one time-major [T, N] rollout.
 
   `rollout` has actions, logp, values, rewards, discounts [T, N] (actions [T, N, A] when
@@ -85,7 +90,15 @@ def ppo_update(loss_fn: Callable, opt: optax.GradientTransformation, params, opt
   and takes one `guarded_apply` step on each run of `minibatch` of them, gathered from the
   flat arrays; `loss_fn(params, batch: losses.PPOBatch) -> (loss, metrics)`, `params`
   being the pytree trained.
+
+  `target_kl` > 0 stops the update early, as Stable-Baselines3 does: a minibatch whose
+  `ppo/approx_kl` (the loss's metric, under the params before its step) exceeds
+  1.5 x target_kl takes no step, and neither does any later one of this update. The
+  metrics then average over the steps taken, and `ppo/kl_stop_frac` is the share left
+  out. 0 (the default) never stops, and traces the plain loop.
   """
+  if target_kl < 0:
+    raise ValueError(f"target_kl must be >= 0 (0: no early stop), got {target_kl!r}")
   advantages, returns = gae_targets(rollout.rewards, rollout.discounts, rollout.values, rollout.last_value, lam)
   t, n = rollout.rewards.shape
   size = t * n
@@ -95,18 +108,40 @@ def ppo_update(loss_fn: Callable, opt: optax.GradientTransformation, params, opt
       lambda a: a.reshape(size, *a.shape[2:]),
       losses.PPOBatch(inputs, rollout.actions, rollout.logp, advantages, returns, rollout.noise_std, rollout.mask))
 
-  def minibatch_step(carry, idx):
-    params, opt_state, skipped = carry
+  def gradients(params, idx):
     mb = jax.tree_util.tree_map(lambda a: a[idx], flat)  # a gather: the inputs are never permuted whole
     (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+    return loss, metrics, grads
+
+  def minibatch_step(carry, idx):
+    params, opt_state, skipped = carry
+    loss, metrics, grads = gradients(params, idx)
     params, opt_state, ok = guarded_apply(opt, params, opt_state, grads, loss)
     return (params, opt_state, skipped + 1 - ok.astype(jnp.int32)), (metrics, optax.tree.norm(grads))
 
+  def minibatch_step_until_kl(carry, idx):
+    params, opt_state, skipped, stopped = carry
+    loss, metrics, grads = gradients(params, idx)
+    stopped = stopped | (metrics["ppo/approx_kl"] > 1.5 * target_kl)
+    params, opt_state, ok = guarded_apply(opt, params, opt_state, grads, loss, hold=stopped)
+    skipped = skipped + (~ok & ~stopped).astype(jnp.int32)
+    return (params, opt_state, skipped, stopped), (metrics, optax.tree.norm(grads), ~stopped)
+
+  step = minibatch_step if target_kl == 0 else minibatch_step_until_kl
+
   def epoch(carry, key):
     perm = jax.random.permutation(key, size).reshape(size // minibatch, minibatch)
-    return jax.lax.scan(minibatch_step, carry, perm)
+    return jax.lax.scan(step, carry, perm)
 
-  (params, opt_state, skipped), (metrics, grad_norm) = jax.lax.scan(
-      epoch, (params, opt_state, jnp.zeros((), jnp.int32)), jax.random.split(key, epochs))
-  return PPOResult(params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics), jnp.mean(grad_norm), skipped,
-                   advantages, returns)
+  carry = (params, opt_state, jnp.zeros((), jnp.int32))
+  if target_kl == 0:
+    (params, opt_state, skipped), (metrics, grad_norm) = jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
+    return PPOResult(params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics), jnp.mean(grad_norm), skipped,
+                     advantages, returns)
+  (params, opt_state, skipped, _), (metrics, grad_norm, taken) = jax.lax.scan(
+      epoch, carry + (jnp.array(False),), jax.random.split(key, epochs))
+  weight = taken.astype(jnp.float32)
+  count = jnp.maximum(jnp.sum(weight), 1.0)  # the first step is always taken unless its KL already exceeds
+  mean_taken = lambda m: jnp.sum(m * weight) / count
+  metrics = dict(jax.tree_util.tree_map(mean_taken, metrics), **{"ppo/kl_stop_frac": 1.0 - jnp.mean(weight)})
+  return PPOResult(params, opt_state, metrics, mean_taken(grad_norm), skipped, advantages, returns)

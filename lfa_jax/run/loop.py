@@ -216,6 +216,7 @@ class Loop:
       self._close()
       raise
     self._progress_at_save = self._stage_progress()
+    self._saved_at = None if restored is None else self._position()
     self._start = time.perf_counter()
     self._wall0 = float(self.host["wall_s"])
 
@@ -299,6 +300,10 @@ class Loop:
       return 0
     return stage.progress() if stage.progress is not None else self.env_steps
 
+  def _position(self) -> tuple:
+    """Where the run stands: its stage, env step and the stage's progress (what a checkpoint would hold)."""
+    return self.host["stage"], self.env_steps, self._stage_progress()
+
   def save(self, eval_returns: Optional[Sequence[float]] = None) -> None:
     self.host["wall_s"] = self.wall_s()
     for h, writer in zip(self.host["per_seed"], self.logs):
@@ -312,6 +317,7 @@ class Loop:
     # and the end of its pre-training share an env step. host["env_steps"] has the step.
     self.checkpointer.save(self.host["saves"], self.state, host, replay, mean)
     self._progress_at_save = self._stage_progress()
+    self._saved_at = self._position()
     self.write_summary()
 
   def _variant(self) -> str:
@@ -421,7 +427,7 @@ class Loop:
             log.info("stage %s finished at env step %d: stopping as asked (stop_after); the same command "
                      "without it resumes at stage %s", stage.name, self.env_steps, self.host["stage"])
             break
-        if stop.set:
+        if stop.set and self._saved_at != self._position():  # a stop right after a save writes no copy of it
           self.save()
         summary = self.write_summary()
       finally:

@@ -341,6 +341,30 @@ def test_ppo_update_is_one_jit_and_learns_a_fixed_batch():
       lambda a, b: float(np.abs(np.asarray(a) - b).max()), state.params.encoder, enc0))) > 0
 
 
+@pytest.mark.parametrize("target_kl", [0.0, 1e-6])
+def test_ppo_stack_update_stops_early_at_its_target_kl(target_kl):
+  """train.target_kl reaches ppo_stack's update: a rollout whose logp is not the policy's stops at once."""
+  c = _config("ppo_stack")
+  c.train.minibatch = 8
+  c.train.target_kl = target_kl
+  state = ppo_stack.init_state(jax.random.PRNGKey(1),
+                               ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c)), c)
+  rng = np.random.default_rng(0)
+  t, n = 4, 4
+  ro = learner_lib.Rollout(
+      rng.integers(0, 256, (t, n, *STACK)).astype(np.uint8), rng.integers(0, 3, (t, n)).astype(np.int32),
+      rng.normal(-1.5, 0.5, (t, n)).astype(np.float32), np.zeros((t, n), np.float32),
+      rng.normal(size=(t, n)).astype(np.float32), np.full((t, n), 0.99, np.float32), np.zeros(n, np.float32))
+  before = jax.tree_util.tree_map(np.array, state.params)
+  state, m = ppo_stack.make_update(c)(state, ro)
+  moved = max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+      lambda a, b: float(np.abs(np.asarray(a) - b).max()), state.params, before)))
+  if target_kl:
+    assert float(m["ppo/kl_stop_frac"]) == 1.0 and moved == 0.0  # the first minibatch's KL is already above
+  else:
+    assert "ppo/kl_stop_frac" not in m and moved > 0
+
+
 # ----------------------------------------------------------------------------- bad input
 
 

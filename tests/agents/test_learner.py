@@ -15,6 +15,8 @@ from lfa_jax.rl import losses
 from lfa_jax.nets import networks as nets
 from lfa_jax import rl
 
+from conftest import small_config
+
 REP = ("encoder", "decoder", "predictor")
 POLICY = ("actor", "critic", "q")
 
@@ -146,6 +148,19 @@ def test_ppo_value_loss_decreases_on_a_fixed_rollout(learners, fresh_state, batc
     state, metrics, _ = learners["discrete"].ppo_update(state, rollout)
     value_losses.append(float(metrics["ppo/value_loss"]))
   assert value_losses[-1] < 0.9 * value_losses[0], value_losses
+
+
+def test_ppo_update_stops_early_at_its_target_kl(fresh_state, batches, host_copy, action_specs):
+  """train.target_kl reaches LFA's PPO step: the fixture rollout's logp is not the policy's, so it stops at once."""
+  config = small_config(q_head=True)
+  config.train.target_kl = 1e-6
+  learner = learner_lib.Learner(config)
+  state = fresh_state("discrete")
+  before = host_copy(groups(state.params, POLICY))
+  state, metrics, _ = learner.ppo_update(state, batches.rollout(action_specs["discrete"]))
+  assert float(metrics["ppo/kl_stop_frac"]) == 1.0
+  assert_bitwise_equal(before, groups(state.params, POLICY))
+  assert int(state.ppo_steps) == 1 and int(state.nonfinite_steps) == 0  # held back, not skipped as non-finite
 
 
 # ----------------------------------------------------------------------------- recompiles
@@ -374,7 +389,6 @@ def test_noise_scale_schedule():
 def test_pred_lr_scale_multiplies_only_the_predictors_step(small_params, batches, host_copy):
   """One Stage 1 step from the same state: the predictor moves `scale` times as far; encoder and decoder
   move exactly as with scale 1 (Adam's step does not depend on the scale of other components)."""
-  from conftest import small_config
   spec = nets.ActionSpec("discrete", 3)
   batch = batches.rep(spec)
   before = host_copy(small_params["discrete"])

@@ -488,6 +488,41 @@ class _NoBar:
     pass
 
 
+def _checkpoint_steps(workdir) -> list[int]:
+  c = ckpt_lib.Checkpointer(workdir, create=False)
+  try:
+    return c.all_steps()
+  finally:
+    c.close()
+
+
+def test_a_stop_saves_once_and_not_again_where_the_last_checkpoint_stands(tmp_path, monkeypatch):
+  """A stop saves the run where it stands, unless its latest checkpoint is already there (a second copy
+  of the same state costs a checkpoint's disk and, for a packed run, its size in the repository)."""
+
+  class StoppedFlag(loop.StopFlag):
+    set = True  # as if SIGTERM had come before the first step
+
+    def __init__(self):
+      pass
+
+    def __enter__(self):
+      return self
+
+    def __exit__(self, *exc):
+      return False
+
+  monkeypatch.setattr(loop, "StopFlag", StoppedFlag)
+  c = _tiny()
+  t = _loop(c, tmp_path)
+  summary = t.run()  # nothing saved yet: the stop writes the first checkpoint
+  assert summary["stopped"] and t.host["saves"] == 1
+  assert _checkpoint_steps(tmp_path) == [1]
+  t = _loop(c, tmp_path)  # resumed at that checkpoint, stopped again before any work
+  assert t.run()["stopped"] and t.host["saves"] == 1
+  assert _checkpoint_steps(tmp_path) == [1]
+
+
 def test_missing_checkpoint_and_config_errors(tmp_path):
   with pytest.raises(ckpt_lib.CheckpointError, match="config.json"):
     export.load_agent(tmp_path)
