@@ -237,6 +237,9 @@ def final_eval_command(workdir, policy: str, episodes: int, seed_set: str = "rep
 def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
   """(number, env steps) of the latest finished checkpoint holding `seed`: its final params, not the best."""
   from lfa_jax.run import layout
+  record = layout.packed_params_record(workdir, seed)
+  if record is not None:  # a params-only pack: the checkpoint its params came from
+    return int(record["checkpoint_step"]), int(record["env_steps"])
   root, _ = layout.checkpoint_root(workdir, seed)
   checkpointer = ckpt_lib.Checkpointer(root, create=False)
   try:

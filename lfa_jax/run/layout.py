@@ -26,6 +26,10 @@ from lfa_jax.run import metrics as metrics_lib
 
 SEEDS_FILE = "seeds.json"
 SUMMARY_FILE = "summary.json"
+# A finished run packed with its final params alone (pack(params_only=True)) has no checkpoints/;
+# each seed_<s>/ holds params/ (orbax, params only) and params.json (the checkpoint they came from).
+PARAMS_DIR = "params"
+PARAMS_RECORD = "params.json"
 
 
 def seed_dir(workdir: str | os.PathLike, seed: int) -> Path:
@@ -115,6 +119,8 @@ def load_params(workdir: str | os.PathLike, index: int = 0, step: Optional[int] 
     raise FileNotFoundError(f"{workdir} does not exist; pass a training workdir")
   seeds = read_seeds(workdir)
   seed = seed_index(workdir, index)
+  if packed_params_record(workdir, seed) is not None:
+    return _load_packed_params(workdir, seed, step)
   root, stacked = checkpoint_root(workdir, seed)
   config = seeds_lib.seed_config(ckpt_lib.load_config(root), seed)
   algo = ckpt_lib.saved_algo(config)
@@ -134,13 +140,55 @@ def load_params(workdir: str | os.PathLike, index: int = 0, step: Optional[int] 
   return config, params, f"{where} (env step {host['env_steps']})"
 
 
+def packed_params_record(workdir: str | os.PathLike, seed: int) -> Optional[dict]:
+  """The params.json of `seed` in a params-only pack (no checkpoints/), else None."""
+  workdir = Path(workdir)
+  path = seed_dir(workdir, seed) / PARAMS_RECORD
+  if (workdir / ckpt_lib.CHECKPOINT_DIR).exists() or not path.exists():
+    return None
+  try:
+    return json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise ckpt_lib.CheckpointError(f"{path} is corrupt ({e}); pack the run again") from e
+
+
+def _load_packed_params(workdir: Path, seed: int, step: Optional[int]):
+  import jax
+  import orbax.checkpoint as ocp
+  from flax import serialization
+
+  from lfa_jax import agents
+  from lfa_jax.run import seeds as seeds_lib
+
+  record = packed_params_record(workdir, seed)
+  if step is not None and int(step) != record["checkpoint_step"]:
+    raise ckpt_lib.CheckpointError(
+        f"{workdir} holds the final params of each seed alone (checkpoint {record['checkpoint_step']} of the "
+        f"run), not checkpoint {step}: leave --step out")
+  config = seeds_lib.seed_config(ckpt_lib.load_config(workdir), seed)
+  target = agents.module(ckpt_lib.saved_algo(config)).build_state(config).params
+  path = (seed_dir(workdir, seed) / PARAMS_DIR).absolute()
+  try:
+    restored = ocp.StandardCheckpointer().restore(path, serialization.to_state_dict(jax.device_get(target)))
+    params = serialization.from_state_dict(target, restored)
+  except Exception as e:
+    raise ckpt_lib.CheckpointError(f"packed params in {path} are corrupt or do not match {workdir / ckpt_lib.CONFIG_FILE} "
+                                   f"({type(e).__name__}: {e}); pack the run again") from e
+  digest = ckpt_lib.tree_digest(params)
+  if digest != record.get("params_sha256"):
+    raise ckpt_lib.CheckpointError(f"packed params in {path} are corrupt: their sha256 {digest[:12]} is not the "
+                                   f"{str(record.get('params_sha256'))[:12]} in {PARAMS_RECORD}; pack the run again")
+  return config, params, f"{path} (checkpoint {record['checkpoint_step']}, env step {record['env_steps']})"
+
+
 # ----------------------------------------------------------------------------- packing a run for a commit
 
 def _dir_bytes(path: Path) -> int:
   return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = False) -> dict:
+def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = False,
+         params_only: bool = False) -> dict:
   """Copies the training run(s) under `workdir` to `out` without their replay buffers.
 
   Every run found there (a folder with checkpoints/: one run, or bin/ablate.py's variant
@@ -151,6 +199,12 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = F
   and `--workdir out`: LFA's Stage 1 collects its random data again, kept only if it
   matches the saved sha256 (`replay_rebuilt`); LFA's joint stage continues with an empty
   replay that its rollouts refill (`replay_dropped`); sac_stack refuses (`lfa_jax.run.loop`).
+
+  `params_only` packs finished runs for their results alone: no checkpoints/, and each
+  seed_<s>/ gets its final params (the latest checkpoint's; no optimiser state, a third of
+  the train state) in params/ and params.json (that checkpoint, its env step and the
+  params' sha256). Evaluation, plots and reports read the copy as they read the run
+  (`load_params`); training cannot resume from it, so a run that is not finished is refused.
 
   Returns {"runs": [run folders, relative to workdir], "bytes": size of the copy,
   "dropped_bytes": size of what was left out}.
@@ -167,6 +221,8 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = F
   runs = sorted(p.parent for p in src.rglob(ckpt_lib.CHECKPOINT_DIR) if p.is_dir())
   if not runs:
     raise ckpt_lib.CheckpointError(f"no checkpoints under {workdir}: nothing to resume from")
+  if params_only:
+    return _pack_params(src, dest, runs)
   keep = {}
   for run in runs:
     checkpointer = ckpt_lib.Checkpointer(run, create=False)
@@ -192,6 +248,49 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = F
     return left
 
   shutil.copytree(src, dest, ignore=ignore, dirs_exist_ok=True)
+  return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": _dir_bytes(dest), "dropped_bytes": dropped}
+
+
+def _pack_params(src: Path, dest: Path, runs: list) -> dict:
+  """pack(params_only=True): every run's logs and configs, and each seed's final params alone."""
+  import shutil
+
+  import jax
+  import orbax.checkpoint as ocp
+  from flax import serialization
+
+  from lfa_jax.run import loop
+
+  latest = {}
+  for run in runs:
+    checkpointer = ckpt_lib.Checkpointer(run, create=False)
+    try:
+      step = checkpointer.latest_step()
+      host = checkpointer.restore_host(step)
+    finally:
+      checkpointer.close()
+    if host.get("stage") != loop.DONE:
+      raise ckpt_lib.CheckpointError(
+          f"{run} is not finished (its latest checkpoint {step} is in stage {host.get('stage')!r}, env step "
+          f"{host.get('env_steps')}): a params-only copy cannot resume it; pack it without --params_only")
+    latest[run] = (step, int(host["env_steps"]))
+  dropped = sum(_dir_bytes(run / ckpt_lib.CHECKPOINT_DIR) for run in runs)
+  skip = {ckpt_lib.CHECKPOINT_DIR, ckpt_lib.QUARANTINE_DIR}
+  shutil.copytree(src, dest, ignore=lambda folder, names: {n for n in names if n in skip}, dirs_exist_ok=True)
+  for run in runs:
+    step, env_steps = latest[run]
+    out = dest / run.relative_to(src)
+    for index, seed in enumerate(read_seeds(run)):
+      _, params, source = load_params(run, index, step)
+      params = jax.device_get(params)
+      folder = seed_dir(out, seed)
+      folder.mkdir(parents=True, exist_ok=True)
+      checkpointer = ocp.StandardCheckpointer()
+      checkpointer.save((folder / PARAMS_DIR).absolute(), serialization.to_state_dict(params), force=True)
+      checkpointer.wait_until_finished()
+      ckpt_lib.write_json_atomic(folder / PARAMS_RECORD, {
+          "checkpoint_step": int(step), "env_steps": env_steps, "source": source,
+          "params_sha256": ckpt_lib.tree_digest(params)})
   return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": _dir_bytes(dest), "dropped_bytes": dropped}
 
 

@@ -175,6 +175,10 @@ class Loop:
     ckpt_lib.check_config(self.workdir, self.config)
     older_seed_folders = (not (self.workdir / ckpt_lib.CHECKPOINT_DIR).exists()
                           and any(self.workdir.glob(f"seed_*/{ckpt_lib.CHECKPOINT_DIR}")))
+    if not (self.workdir / ckpt_lib.CHECKPOINT_DIR).exists() and any(self.workdir.glob(f"seed_*/{layout.PARAMS_RECORD}")):
+      raise ckpt_lib.CheckpointError(
+          f"{self.workdir} is a params-only copy of a finished run (bin/pack.py --params_only): it evaluates, but "
+          f"training cannot resume from it. Train in a new workdir.")
     if older_seed_folders or (layout.is_legacy_single(self.workdir) and ckpt_lib.has_checkpoint(self.workdir)):
       raise ckpt_lib.CheckpointError(
           f"{self.workdir} holds single-run checkpoints of an older layout: they still evaluate (bin/evaluate.py), "

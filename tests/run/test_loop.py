@@ -364,6 +364,44 @@ def _collected(tmp_path, c) -> tuple[Path, list]:
     _close(t)
 
 
+def test_a_params_only_pack_evaluates_like_the_run_and_refuses_to_train(finished_run, tmp_path):
+  """bin/pack.py --params_only: no checkpoints, each seed's final params alone; the final evaluation of every
+  seed reads them as it reads the run's latest checkpoint, and gives the same returns."""
+  from lfa_jax.run import evaluate
+  wd = finished_run
+  packed = tmp_path / "final"
+  out = layout.pack(wd, packed, params_only=True)
+  assert out["runs"] == ["."] and not (packed / "checkpoints").exists()
+  assert layout.read_metrics(packed) == layout.read_metrics(wd) and layout.read_seeds(packed) == layout.read_seeds(wd)
+  assert out["bytes"] < 0.5 * layout.pack(wd, tmp_path / "resumable")["bytes"]  # no optimiser state
+  _, latest, _ = _steps(wd)
+  _, want, _ = layout.load_params(wd, 0, latest)
+  _, got, source = layout.load_params(packed, 0)
+  assert f"checkpoint {latest}" in source
+  for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got), strict=True):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  a = evaluate.evaluate_all_seeds(wd, episodes=2, out=tmp_path / "run.json")
+  b = evaluate.evaluate_all_seeds(packed, episodes=2)
+  for key in ("returns", "checkpoint_step", "env_steps", "episode_seeds"):
+    assert [r[key] for r in a["results"].values()] == [r[key] for r in b["results"].values()], key
+  with pytest.raises(ckpt_lib.CheckpointError, match="leave --step out"):
+    layout.load_params(packed, 0, step=latest + 1)
+  with pytest.raises(ckpt_lib.CheckpointError, match="params-only copy"):
+    _loop(_tiny(), packed)
+  record = packed / "seed_0" / layout.PARAMS_RECORD
+  record.write_text(record.read_text().replace('"params_sha256": "', '"params_sha256": "0'))
+  with pytest.raises(ckpt_lib.CheckpointError, match="corrupt"):
+    layout.load_params(packed, 0)
+
+
+def test_a_params_only_pack_of_an_unfinished_run_is_refused(tmp_path):
+  wd = tmp_path / "run"
+  assert loop.train(_tiny(), str(wd), progress=False, stop_after=lfa_agent.STAGE_COLLECT)["stopped"]
+  with pytest.raises(ckpt_lib.CheckpointError, match="is not finished"):
+    layout.pack(wd, tmp_path / "final", params_only=True)
+  assert not (tmp_path / "final").exists()
+
+
 def test_a_packed_stage1_checkpoint_collects_its_replay_again_and_resumes(tmp_path, caplog):
   """Stage 1 pre-trains on the random frames in its replay: a packed copy has none, so the resume collects them
   again (fresh actors start from the seeds as the run's did) and goes on only if their sha256 is the saved one."""
