@@ -322,23 +322,33 @@ def test_ppo_stack_logp_is_under_the_noisy_behaviour_and_the_loss_matches_it():
   assert abs(float(m["ppo/approx_kl"])) < 1e-6 and float(m["ppo/clip_frac"]) == 0.0
 
 
-def test_ppo_update_is_one_jit_and_learns_a_fixed_batch():
-  c = _config("ppo_stack")
-  c.train.minibatch = 8
+def _ppo_stack_update_inputs(c, logp=None):
+  """A fresh discrete ppo_stack state of `c` and a 4 x 4 rollout of random frames; logp default: uniform's."""
   state = ppo_stack.init_state(jax.random.PRNGKey(1),
                                ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c)), c)
   rng = np.random.default_rng(0)
   t, n = 4, 4
   ro = learner_lib.Rollout(
       rng.integers(0, 256, (t, n, *STACK)).astype(np.uint8), rng.integers(0, 3, (t, n)).astype(np.int32),
-      np.full((t, n), -np.log(3), np.float32), np.zeros((t, n), np.float32), rng.normal(size=(t, n)).astype(np.float32),
-      np.full((t, n), 0.99, np.float32), np.zeros(n, np.float32))
+      np.full((t, n), -np.log(3), np.float32) if logp is None else logp, np.zeros((t, n), np.float32),
+      rng.normal(size=(t, n)).astype(np.float32), np.full((t, n), 0.99, np.float32), np.zeros(n, np.float32))
+  return state, ro
+
+
+def _max_change(after, before) -> float:
+  return max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+      lambda a, b: float(np.abs(np.asarray(a) - b).max()), after, before)))
+
+
+def test_ppo_update_is_one_jit_and_learns_a_fixed_batch():
+  c = _config("ppo_stack")
+  c.train.minibatch = 8
+  state, ro = _ppo_stack_update_inputs(c)
   update = ppo_stack.make_update(c)
   enc0 = jax.tree_util.tree_map(np.array, state.params.encoder)
   state, m = update(state, ro)
   assert int(state.updates) == 1 and int(m["nonfinite"]) == 0
-  assert max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
-      lambda a, b: float(np.abs(np.asarray(a) - b).max()), state.params.encoder, enc0))) > 0
+  assert _max_change(state.params.encoder, enc0) > 0
 
 
 @pytest.mark.parametrize("target_kl", [0.0, 1e-6])
@@ -347,22 +357,13 @@ def test_ppo_stack_update_stops_early_at_its_target_kl(target_kl):
   c = _config("ppo_stack")
   c.train.minibatch = 8
   c.train.target_kl = target_kl
-  state = ppo_stack.init_state(jax.random.PRNGKey(1),
-                               ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c)), c)
-  rng = np.random.default_rng(0)
-  t, n = 4, 4
-  ro = learner_lib.Rollout(
-      rng.integers(0, 256, (t, n, *STACK)).astype(np.uint8), rng.integers(0, 3, (t, n)).astype(np.int32),
-      rng.normal(-1.5, 0.5, (t, n)).astype(np.float32), np.zeros((t, n), np.float32),
-      rng.normal(size=(t, n)).astype(np.float32), np.full((t, n), 0.99, np.float32), np.zeros(n, np.float32))
+  state, ro = _ppo_stack_update_inputs(c, np.random.default_rng(1).normal(-1.5, 0.5, (4, 4)).astype(np.float32))
   before = jax.tree_util.tree_map(np.array, state.params)
   state, m = ppo_stack.make_update(c)(state, ro)
-  moved = max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
-      lambda a, b: float(np.abs(np.asarray(a) - b).max()), state.params, before)))
-  if target_kl:
-    assert float(m["ppo/kl_stop_frac"]) == 1.0 and moved == 0.0  # the first minibatch's KL is already above
+  if target_kl:  # the first minibatch's KL is already above the bound
+    assert float(m["ppo/kl_stop_frac"]) == 1.0 and _max_change(state.params, before) == 0.0
   else:
-    assert "ppo/kl_stop_frac" not in m and moved > 0
+    assert "ppo/kl_stop_frac" not in m and _max_change(state.params, before) > 0
 
 
 # ----------------------------------------------------------------------------- bad input
