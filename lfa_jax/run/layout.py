@@ -294,6 +294,66 @@ def _pack_params(src: Path, dest: Path, runs: list) -> dict:
   return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": _dir_bytes(dest), "dropped_bytes": dropped}
 
 
+def merge(sources, dest: str | os.PathLike) -> dict:
+  """Joins params-only packs of one config with disjoint seeds into one run folder at `dest`.
+
+  For a comparison whose seeds were trained in pieces (say, two seeds in one session and three
+  in the next, each piece a finished run packed with `pack(params_only=True)`): each seed
+  trains exactly as it would beside the others, so the pieces together are the run of all
+  the seeds. The configs must agree in every field but `seed` (a piece's first seed) and
+  `log.machine`. `dest` gets the first piece's config.json, every piece's seed_<s>/ folders,
+  seeds.json with the seeds in the pieces' order, and summary.json with the pieces' wall-clock
+  added up and `merged_from` (each piece's folder, seeds, wall-clock and starts). Earlier
+  final evaluations are not carried over: evaluate the merged folder. Returns the summary.
+  """
+  import shutil
+
+  sources = [Path(src) for src in sources]
+  dest = Path(dest)
+  if len(sources) < 2:
+    raise ValueError(f"merge needs two or more run folders, got {len(sources)}")
+  if dest.exists() and any(dest.iterdir()):
+    raise FileExistsError(f"{dest} exists and is not empty; pick a new folder or remove it")
+  seeds, configs = [], []
+  for src in sources:
+    if not is_run(src):
+      raise ckpt_lib.CheckpointError(f"{src} is not a run folder of this layout (no {SEEDS_FILE})")
+    if (src / ckpt_lib.CHECKPOINT_DIR).exists():
+      raise ckpt_lib.CheckpointError(f"{src} holds checkpoints: merge params-only packs of finished runs "
+                                     f"(bin/pack.py --params_only)")
+    for seed in read_seeds(src):
+      if packed_params_record(src, seed) is None:
+        raise ckpt_lib.CheckpointError(f"{src} has no packed params for seed {seed} "
+                                       f"({seed_dir(src, seed) / PARAMS_RECORD}); pack it with --params_only")
+      if seed in seeds:
+        raise ValueError(f"seed {seed} is in more than one of {[str(s) for s in sources]}: the pieces must have "
+                         f"disjoint seeds")
+      seeds.append(seed)
+    configs.append(ckpt_lib.load_config_dict(src))
+  for src, config in zip(sources[1:], configs[1:]):
+    diff = {k: v for k, v in ckpt_lib.config_changes(configs[0], config).items() if k not in ("seed", "log.machine")}
+    if diff:
+      details = "; ".join(f"{k}: {a!r} in {sources[0]}, {b!r} in {src}" for k, (a, b) in diff.items())
+      raise ValueError(f"{src} was trained with another config than {sources[0]} ({details}); merge runs of one config")
+  summaries = [read_summary(src) or {} for src in sources]
+  dest.mkdir(parents=True, exist_ok=True)
+  shutil.copy(sources[0] / ckpt_lib.CONFIG_FILE, dest / ckpt_lib.CONFIG_FILE)
+  for src in sources:
+    for seed in read_seeds(src):
+      shutil.copytree(seed_dir(src, seed), seed_dir(dest, seed))
+  ckpt_lib.write_json_atomic(dest / SEEDS_FILE, {"seeds": seeds})
+  summary = dict(summaries[0], seeds=seeds)
+  for key in ("last_eval", "best_eval"):
+    summary[key] = {k: v for piece in summaries for k, v in (piece.get(key) or {}).items()}
+  walls = [piece.get("wall_s") for piece in summaries]
+  summary["wall_s"] = float(sum(walls)) if all(w is not None for w in walls) else None
+  summary["starts"] = [start for piece in summaries for start in piece.get("starts", [])]
+  summary["merged_from"] = [{"workdir": str(src), "seeds": read_seeds(src), "wall_s": piece.get("wall_s"),
+                             "starts": piece.get("starts", [])} for src, piece in zip(sources, summaries)]
+  ckpt_lib.write_json_atomic(dest / SUMMARY_FILE, summary)
+  return summary
+
+
 # ----------------------------------------------------------------------------- starting a run from another's checkpoint
 
 FORKED_FROM_FILE = "forked_from.json"

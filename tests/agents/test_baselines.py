@@ -4,6 +4,7 @@ in the training loop (`lfa_jax.run.loop`, agents `lfa_jax.agents.ppo_stack` / `s
 included."""
 
 import json
+import shutil
 
 import chex
 import jax
@@ -397,6 +398,41 @@ def _tiny(name, **over):
     group, key = k.split(".")
     c[group][key] = v
   return c
+
+
+def test_seeds_trained_in_pieces_merge_into_the_run_of_all_of_them(tmp_path):
+  """ppo_stack seeds 0 and 1 trained one at a time, packed params-only and merged, equal a lockstep run of both:
+  the same params to the bit, the same logs, and the same final evaluation returns."""
+  from lfa_jax.run import evaluate
+  c = _tiny("smoke,ppo_stack")
+  for name, seeds in (("both", [0, 1]), ("a", [0]), ("b", [1])):
+    assert loop.train(c, str(tmp_path / name), seeds=seeds, progress=False)["stage"] == loop.DONE
+  for name in ("both", "a", "b"):
+    layout.pack(tmp_path / name, tmp_path / f"{name}_final", params_only=True)
+  merged = tmp_path / "merged"
+  summary = layout.merge([tmp_path / "a_final", tmp_path / "b_final"], merged)
+  assert layout.read_seeds(merged) == [0, 1] and [p["seeds"] for p in summary["merged_from"]] == [[0], [1]]
+  assert summary["wall_s"] == pytest.approx(sum(layout.read_summary(tmp_path / n)["wall_s"] for n in ("a", "b")))
+  for index, seed in enumerate([0, 1]):
+    _, want, _ = layout.load_params(tmp_path / "both_final", index)
+    _, got, _ = layout.load_params(merged, index)
+    chex.assert_trees_all_equal(jax.device_get(got), jax.device_get(want))
+    strip = lambda rs: [{k: v for k, v in r.items() if not (k.endswith("_s") or k.startswith("time/"))} for r in rs]
+    assert strip(layout.read_metrics(merged, seed)) == strip(layout.read_metrics(tmp_path / "both", seed))
+  a = evaluate.evaluate_all_seeds(tmp_path / "both_final", episodes=2)
+  b = evaluate.evaluate_all_seeds(merged, episodes=2)
+  assert {s: r["returns"] for s, r in a["results"].items()} == {s: r["returns"] for s, r in b["results"].items()}
+  with pytest.raises(ValueError, match="disjoint seeds"):
+    layout.merge([tmp_path / "a_final", tmp_path / "both_final"], tmp_path / "bad")
+  with pytest.raises(ckpt_lib.CheckpointError, match="holds checkpoints"):
+    layout.merge([tmp_path / "a_final", tmp_path / "b"], tmp_path / "bad2")
+  other = tmp_path / "other_final"
+  shutil.copytree(tmp_path / "b_final", other)
+  config = json.loads((other / "config.json").read_text())
+  config["loss"]["clip"] = 0.3
+  (other / "config.json").write_text(json.dumps(config))
+  with pytest.raises(ValueError, match="loss.clip"):
+    layout.merge([tmp_path / "a_final", other], tmp_path / "bad3")
 
 
 def test_a_checkpoint_loaded_as_another_algo_gives_a_clear_error(tmp_path):
