@@ -221,6 +221,8 @@ def test_every_documented_config_loads(monkeypatch):
            *sorted(ROOT.glob("scripts/*"))]
   seen = set()
   for f in files:
+    if not f.is_file():  # e.g. a local scripts/__pycache__
+      continue
     for arg in _config_args(f.read_text()):
       if "$" in arg or "<" in arg or arg == "instead":
         continue
