@@ -354,6 +354,74 @@ def merge(sources, dest: str | os.PathLike) -> dict:
   return summary
 
 
+SPLIT_FROM_FILE = "split_from.json"
+
+
+def split(src: str | os.PathLike, dest: str | os.PathLike, seeds, step: Optional[int] = None) -> dict:
+  """A new workdir at `dest` holding `seeds`, some of the seeds of the run in `src`, at its checkpoint `step`.
+
+  The other half of `merge`: a run whose seeds train in lockstep can go on in pieces that each
+  fit a session (say, two of five seeds through LFA's Stage 2 in one session, three in the
+  next), since each seed computes the same beside others as alone. `dest` gets that
+  checkpoint (default: the latest) cut to `seeds`: their train state, host counters, logs and
+  replay (when src has it), under the config of src with its `seed` field set to the first
+  of `seeds`, and `split_from.json` (src, step, env step, stage, seeds). The same training
+  command with `--workdir dest` and those seeds resumes it. src is only read.
+  """
+  import shutil
+
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from lfa_jax import agents
+  from lfa_jax.run import seeds as seeds_lib
+
+  src, dest = Path(src), Path(dest)
+  if not is_run(src):
+    raise ckpt_lib.CheckpointError(f"{src} is not a training workdir of this layout (no {SEEDS_FILE})")
+  have = read_seeds(src)
+  seeds = [int(x) for x in seeds]
+  if not seeds or len(set(seeds)) != len(seeds) or any(x not in have for x in seeds):
+    raise ValueError(f"--seeds must be distinct seeds of {src}, which holds {have}; got {seeds}")
+  if ckpt_lib.has_checkpoint(dest) or (dest.exists() and any(dest.iterdir())):
+    raise FileExistsError(f"{dest} exists and is not empty; pick a new folder for the split")
+  config = ckpt_lib.load_config(src)
+  single = agents.module(ckpt_lib.saved_algo(config)).build_state(seeds_lib.seed_config(config, have[0]))
+  target = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(have), *a.shape)), single)
+  checkpointer = ckpt_lib.Checkpointer(src, create=False)
+  try:
+    step = checkpointer.latest_step() if step is None else int(step)
+    if step is None:
+      raise ckpt_lib.CheckpointError(f"no checkpoints in {checkpointer.directory}: nothing to split")
+    state, host, replay = checkpointer.restore(target, step, with_replay=True)
+  finally:
+    checkpointer.close()
+  index = np.array([have.index(x) for x in seeds])
+  pick = lambda rows: [rows[i] for i in index]
+  state = jax.tree_util.tree_map(lambda a: np.asarray(a)[index], jax.device_get(state))
+  host = dict(host, seeds=seeds, per_seed=pick(host["per_seed"]))
+  if "agent" in host and "per_seed" in host["agent"]:
+    host["agent"] = dict(host["agent"], per_seed=pick(host["agent"]["per_seed"]))
+  if replay is not None:
+    replay = {f"seed_{x}": replay[f"seed_{x}"] for x in seeds}
+  new_config = seeds_lib.seed_config(config, seeds[0])
+  dest.mkdir(parents=True, exist_ok=True)
+  ckpt_lib.write_config(dest, new_config)
+  ckpt_lib.write_json_atomic(dest / SEEDS_FILE, {"seeds": seeds})
+  for x in seeds:
+    shutil.copytree(seed_dir(src, x), seed_dir(dest, x), ignore=shutil.ignore_patterns(PARAMS_DIR, PARAMS_RECORD))
+  out = ckpt_lib.Checkpointer(dest)
+  try:
+    out.save(step, state, host, replay)
+  finally:
+    out.close()
+  record = {"workdir": str(src.absolute()), "step": step, "env_steps": int(host["env_steps"]),
+            "stage": host.get("stage"), "seeds": seeds, "from_seeds": have}
+  ckpt_lib.write_json_atomic(dest / SPLIT_FROM_FILE, record)
+  return record
+
+
 # ----------------------------------------------------------------------------- starting a run from another's checkpoint
 
 FORKED_FROM_FILE = "forked_from.json"

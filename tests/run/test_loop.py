@@ -402,6 +402,32 @@ def test_a_params_only_pack_of_an_unfinished_run_is_refused(tmp_path):
   assert not (tmp_path / "final").exists()
 
 
+def test_seeds_split_from_a_lockstep_run_train_on_as_they_would_alone(tmp_path):
+  """bin/split.py: seed 1 cut out of a two-seed run at the end of Stage 1, packed (so its random frames are
+  collected again and checked against the split's own replay digest), then trained to the end, ends with the
+  params and log of seed 1 trained alone from the start."""
+  c = _tiny()
+  both = tmp_path / "both"
+  assert loop.train(c, str(both), seeds=[0, 1], progress=False, stop_after=lfa_agent.STAGE_PRETRAIN)["stopped"]
+  record = layout.split(both, tmp_path / "piece", [1])
+  assert record["seeds"] == [1] and record["from_seeds"] == [0, 1] and record["stage"] == lfa_agent.STAGE_JOINT
+  assert json.loads((tmp_path / "piece" / "config.json").read_text())["seed"] == 1
+  layout.pack(tmp_path / "piece", tmp_path / "packed")
+  assert loop.train(c, str(tmp_path / "packed"), seeds=[1], progress=False)["stage"] == loop.DONE
+  assert _latest_host(tmp_path / "packed").get("replay_rebuilt") == [1024]
+  assert loop.train(c, str(tmp_path / "alone"), seeds=[1], progress=False)["stage"] == loop.DONE
+  _, want, _ = layout.load_params(tmp_path / "alone", 0, _steps(tmp_path / "alone")[1])
+  _, got, _ = layout.load_params(tmp_path / "packed", 0, _steps(tmp_path / "packed")[1])
+  for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got), strict=True):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  strip = lambda rs: [{k: v for k, v in r.items() if not (k.endswith("_s") or k.startswith("time/"))} for r in rs]
+  assert strip(layout.read_metrics(tmp_path / "packed", 1)) == strip(layout.read_metrics(tmp_path / "alone", 1))
+  with pytest.raises(ValueError, match="distinct seeds of"):
+    layout.split(both, tmp_path / "bad", [2])
+  with pytest.raises(FileExistsError, match="not empty"):
+    layout.split(both, tmp_path / "piece", [0])
+
+
 def test_a_packed_stage1_checkpoint_collects_its_replay_again_and_resumes(tmp_path, caplog):
   """Stage 1 pre-trains on the random frames in its replay: a packed copy has none, so the resume collects them
   again (fresh actors start from the seeds as the run's did) and goes on only if their sha256 is the saved one."""
