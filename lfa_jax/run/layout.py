@@ -365,8 +365,10 @@ def split(src: str | os.PathLike, dest: str | os.PathLike, seeds, step: Optional
   next), since each seed computes the same beside others as alone. `dest` gets that
   checkpoint (default: the latest) cut to `seeds`: their train state, host counters, logs and
   replay (when src has it), under the config of src with its `seed` field set to the first
-  of `seeds`, and `split_from.json` (src, step, env step, stage, seeds). The same training
-  command with `--workdir dest` and those seeds resumes it. src is only read.
+  of `seeds`, and `split_from.json` (src, step, env step, stage, seeds). The piece's
+  wall-clock so far is src's in proportion to its seeds (they trained one after another in
+  each lockstep step), so merged pieces add up to the run's. The same training command with
+  `--workdir dest` and those seeds resumes it. src is only read.
   """
   import shutil
 
@@ -400,7 +402,10 @@ def split(src: str | os.PathLike, dest: str | os.PathLike, seeds, step: Optional
   index = np.array([have.index(x) for x in seeds])
   pick = lambda rows: [rows[i] for i in index]
   state = jax.tree_util.tree_map(lambda a: np.asarray(a)[index], jax.device_get(state))
-  host = dict(host, seeds=seeds, per_seed=pick(host["per_seed"]))
+  # The seeds trained one after another in each lockstep step (seed_exec loop on a CPU), so the
+  # piece's share of the wall-clock so far is in proportion to its seeds: pieces merged again add up.
+  host = dict(host, seeds=seeds, per_seed=pick(host["per_seed"]),
+              wall_s=float(host.get("wall_s", 0.0)) * len(seeds) / len(have))
   if "agent" in host and "per_seed" in host["agent"]:
     host["agent"] = dict(host["agent"], per_seed=pick(host["agent"]["per_seed"]))
   if replay is not None:
@@ -417,7 +422,8 @@ def split(src: str | os.PathLike, dest: str | os.PathLike, seeds, step: Optional
   finally:
     out.close()
   record = {"workdir": str(src.absolute()), "step": step, "env_steps": int(host["env_steps"]),
-            "stage": host.get("stage"), "seeds": seeds, "from_seeds": have}
+            "stage": host.get("stage"), "seeds": seeds, "from_seeds": have, "wall_s": host["wall_s"],
+            "from_wall_s": host["wall_s"] * len(have) / len(seeds)}
   ckpt_lib.write_json_atomic(dest / SPLIT_FROM_FILE, record)
   return record
 

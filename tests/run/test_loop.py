@@ -412,6 +412,7 @@ def test_seeds_split_from_a_lockstep_run_train_on_as_they_would_alone(tmp_path):
   record = layout.split(both, tmp_path / "piece", [1])
   assert record["seeds"] == [1] and record["from_seeds"] == [0, 1] and record["stage"] == lfa_agent.STAGE_JOINT
   assert json.loads((tmp_path / "piece" / "config.json").read_text())["seed"] == 1
+  assert _latest_host(tmp_path / "piece")["wall_s"] == pytest.approx(_latest_host(both)["wall_s"] / 2)
   layout.pack(tmp_path / "piece", tmp_path / "packed")
   assert loop.train(c, str(tmp_path / "packed"), seeds=[1], progress=False)["stage"] == loop.DONE
   assert _latest_host(tmp_path / "packed").get("replay_rebuilt") == [1024]

@@ -1,0 +1,54 @@
+#!/bin/bash
+# LFA (joint) against ppo_stack on Take Cover at equal agent steps, 5 seeds each, trained one seed at a
+# time so that every piece fits a session of a 2-core machine, then joined for the evaluation and report.
+#
+#   bash scripts/takecover_lfa_vs_ppo_pieces.sh train joint 0       # LFA seed 0: Stage 2 from its packed Stage 1
+#   bash scripts/takecover_lfa_vs_ppo_pieces.sh train ppo_stack 0   # ppo_stack seed 0, from scratch
+#   bash scripts/takecover_lfa_vs_ppo_pieces.sh report              # once all ten pieces are done
+#
+# `train` trains one seed of one variant in $RUNS/s<seed> (resumable: run it again after a stop) and, when
+# it finishes, packs its final params to $OUT/final/<variant>/s<seed>, the folder to commit. LFA's pieces
+# start from $OUT/pieces/s<seed>: the five seeds' lockstep Stage 1, cut into one workdir per seed at its
+# end with bin/split.py and packed without replay (the random frames are collected again on resume and
+# checked against the piece's saved sha256). `report` merges each variant's pieces (bin/merge.py), evaluates
+# every seed's final params on 100 report-seed episodes (greedy for both; sampled and uniformly random for
+# LFA too) and writes the paired statistics and curves to $OUT.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${OUT:-results/takecover/vs_ppo_stack}
+runs=${RUNS:-runs/tc_pieces}
+steps=${STEPS:-50000}
+seeds="0 42 123 456 789"
+case ${1:-} in
+  train)
+    variant=${2:?variant: joint or ppo_stack}
+    seed=${3:?seed}
+    mkdir -p "$runs"
+    if [[ $variant == joint && ! -d $runs/s$seed/joint ]]; then
+      cp -r "$out/pieces/s$seed" "$runs/s$seed"
+    fi
+    python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants "$variant" --seeds "$seed" \
+      --workdir "$runs/s$seed" --noprogress --config.train.total_steps="$steps" \
+      --config.eval.every=$((steps / 10)) --config.log.pretrain_checkpoint_every=100
+    python bin/pack.py --workdir "$runs/s$seed/$variant" --out "$out/final/$variant/s$seed" --params_only
+    ;;
+  report)
+    merged=$runs/merged
+    for variant in joint ppo_stack; do
+      if [[ ! -d $merged/$variant ]]; then
+        python bin/merge.py --out "$merged/$variant" $(for s in $seeds; do echo "$out/final/$variant/s$s"; done)
+      fi
+      python bin/evaluate.py --workdir "$merged/$variant" --all_seeds --policy greedy --episodes 100
+    done
+    python bin/evaluate.py --workdir "$merged/joint" --all_seeds --policy sample --episodes 100
+    python bin/evaluate.py --workdir "$merged/joint" --all_seeds --policy random --episodes 100
+    python bin/report.py "$merged" --out "$out" --returns final_eval:greedy_100 \
+      --extra_rows "joint:sample_100=LFA (sampled policy),joint:random_100=Uniform random"
+    mkdir -p "$out/final_eval"
+    for variant in joint ppo_stack; do cp -r "$merged/$variant/final_eval" "$out/final_eval/$variant"; done
+    ;;
+  *)
+    echo "usage: $0 train joint|ppo_stack SEED | report" >&2
+    exit 2
+    ;;
+esac
