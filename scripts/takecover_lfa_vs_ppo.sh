@@ -8,7 +8,7 @@
 # again after an interruption, and a finished variant is not retrained.
 # Across machines: stop it with SIGTERM (it saves a checkpoint), then
 #   python bin/pack.py --workdir runs/tc_vs_ppo --out results/takecover/vs_ppo_stack/resume
-# and commit that folder (no replay: about 9 MB a seed and checkpoint). On the next machine, copy it
+# and commit that folder (no replay: about 26 MB a seed and checkpoint). On the next machine, copy it
 # back to runs/tc_vs_ppo and run this script again with the same STEPS and VARIANTS. The seeds of a
 # variant train in lockstep, so a stop lands in the same stage for all five: in Stage 1 nothing is
 # lost (its random data is collected again and checked against the checkpoint's digest, and Stage 1

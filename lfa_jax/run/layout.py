@@ -194,7 +194,7 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, all_steps: bool = F
   Every run found there (a folder with checkpoints/: one run, or bin/ablate.py's variant
   folders) keeps its logs, configs and summary, and its latest and best checkpoints (every
   one with `all_steps`) without the replay item; `corrupt_checkpoints/` is left out. The
-  copy is small enough to commit (an LFA seed's train state is about 9 MB; its replay of
+  copy is small enough to commit (an LFA seed's train state is about 26 MB; its replay of
   10k to 100k frames is 50 to 500 MB), and training resumes from it with the same command
   and `--workdir out`: LFA's Stage 1 collects its random data again, kept only if it
   matches the saved sha256 (`replay_rebuilt`); LFA's joint stage continues with an empty
