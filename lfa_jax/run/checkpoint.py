@@ -235,6 +235,20 @@ def shape_mismatches(target, restored) -> list[str]:
   return bad
 
 
+def save_params(path: str | os.PathLike, params) -> None:
+  """Writes `params` alone (no optimiser state) to the orbax folder `path`, replacing one there."""
+  checkpointer = ocp.StandardCheckpointer()
+  checkpointer.save(Path(path).absolute(), serialization.to_state_dict(jax.device_get(params)), force=True)
+  checkpointer.wait_until_finished()
+
+
+def restore_params(path: str | os.PathLike, target):
+  """The params that `save_params` wrote to `path`, restored into the structure of `target` (orbax errors pass)."""
+  restored = ocp.StandardCheckpointer().restore(Path(path).absolute(),
+                                                serialization.to_state_dict(jax.device_get(target)))
+  return serialization.from_state_dict(target, restored)
+
+
 def nonfinite_leaves(tree) -> list[str]:
   """Paths of the floating-point leaves of `tree` that hold a NaN or an infinity."""
   bad = []

@@ -16,8 +16,6 @@ from typing import Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
-from flax import serialization
 
 from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax import envs as envs_lib
@@ -83,9 +81,7 @@ def load_agent(path: str | os.PathLike, step: Optional[int] = None, seed_index: 
     ckpt_lib.check_algo(config, "lfa", path)  # a baseline's workdir: lfa_jax.run.evaluate
     target = _target_params(config)
     try:
-      restored = ocp.StandardCheckpointer().restore(
-          (path / PARAMS_DIR).absolute(), serialization.to_state_dict(jax.device_get(target.params)))
-      params = serialization.from_state_dict(target.params, restored)
+      params = ckpt_lib.restore_params(path / PARAMS_DIR, target.params)
     except Exception as e:
       raise CheckpointError(f"exported params in {path / PARAMS_DIR} are corrupt or do not match "
                             f"{path / ckpt_lib.CONFIG_FILE} ({type(e).__name__}: {e})") from e
@@ -102,9 +98,7 @@ def export_params(workdir: str | os.PathLike, out: str | os.PathLike, step: Opti
   out = Path(out).absolute()
   out.mkdir(parents=True, exist_ok=True)
   ckpt_lib.write_config(out, agent.config)
-  checkpointer = ocp.StandardCheckpointer()
-  checkpointer.save(out / PARAMS_DIR, serialization.to_state_dict(jax.device_get(agent.params)), force=True)
-  checkpointer.wait_until_finished()
+  ckpt_lib.save_params(out / PARAMS_DIR, agent.params)
   return out
 
 

@@ -119,8 +119,9 @@ def load_params(workdir: str | os.PathLike, index: int = 0, step: Optional[int] 
     raise FileNotFoundError(f"{workdir} does not exist; pass a training workdir")
   seeds = read_seeds(workdir)
   seed = seed_index(workdir, index)
-  if packed_params_record(workdir, seed) is not None:
-    return _load_packed_params(workdir, seed, step)
+  record = packed_params_record(workdir, seed)
+  if record is not None:
+    return _load_packed_params(workdir, seed, step, record)
   root, stacked = checkpoint_root(workdir, seed)
   config = seeds_lib.seed_config(ckpt_lib.load_config(root), seed)
   algo = ckpt_lib.saved_algo(config)
@@ -152,15 +153,10 @@ def packed_params_record(workdir: str | os.PathLike, seed: int) -> Optional[dict
     raise ckpt_lib.CheckpointError(f"{path} is corrupt ({e}); pack the run again") from e
 
 
-def _load_packed_params(workdir: Path, seed: int, step: Optional[int]):
-  import jax
-  import orbax.checkpoint as ocp
-  from flax import serialization
-
+def _load_packed_params(workdir: Path, seed: int, step: Optional[int], record: dict):
   from lfa_jax import agents
   from lfa_jax.run import seeds as seeds_lib
 
-  record = packed_params_record(workdir, seed)
   if step is not None and int(step) != record["checkpoint_step"]:
     raise ckpt_lib.CheckpointError(
         f"{workdir} holds the final params of each seed alone (checkpoint {record['checkpoint_step']} of the "
@@ -169,8 +165,7 @@ def _load_packed_params(workdir: Path, seed: int, step: Optional[int]):
   target = agents.module(ckpt_lib.saved_algo(config)).build_state(config).params
   path = (seed_dir(workdir, seed) / PARAMS_DIR).absolute()
   try:
-    restored = ocp.StandardCheckpointer().restore(path, serialization.to_state_dict(jax.device_get(target)))
-    params = serialization.from_state_dict(target, restored)
+    params = ckpt_lib.restore_params(path, target)
   except Exception as e:
     raise ckpt_lib.CheckpointError(f"packed params in {path} are corrupt or do not match {workdir / ckpt_lib.CONFIG_FILE} "
                                    f"({type(e).__name__}: {e}); pack the run again") from e
@@ -256,8 +251,6 @@ def _pack_params(src: Path, dest: Path, runs: list) -> dict:
   import shutil
 
   import jax
-  import orbax.checkpoint as ocp
-  from flax import serialization
 
   from lfa_jax.run import loop
 
@@ -285,9 +278,7 @@ def _pack_params(src: Path, dest: Path, runs: list) -> dict:
       params = jax.device_get(params)
       folder = seed_dir(out, seed)
       folder.mkdir(parents=True, exist_ok=True)
-      checkpointer = ocp.StandardCheckpointer()
-      checkpointer.save((folder / PARAMS_DIR).absolute(), serialization.to_state_dict(params), force=True)
-      checkpointer.wait_until_finished()
+      ckpt_lib.save_params(folder / PARAMS_DIR, params)
       ckpt_lib.write_json_atomic(folder / PARAMS_RECORD, {
           "checkpoint_step": int(step), "env_steps": env_steps, "source": source,
           "params_sha256": ckpt_lib.tree_digest(params)})
