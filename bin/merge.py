@@ -9,7 +9,9 @@
 Each argument is a run folder packed with --params_only (a finished run's final params). The
 configs must agree in every field but the seed; the seeds must be disjoint. A seed trains the
 same alone as beside others, so the merged folder is the run of all the seeds; its
-summary.json adds up the pieces' wall-clock and lists them under `merged_from`.
+summary.json adds up the pieces' wall-clock and lists them under `merged_from`. Final
+evaluations a piece already has (its final_eval/, from `bin/evaluate.py --all_seeds`) are
+joined into the merged folder's, so `--all_seeds` on it evaluates only the seeds that lack one.
 `lfa_jax.run.layout.merge` does it.
 """
 

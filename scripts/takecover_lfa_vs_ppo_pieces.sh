@@ -7,12 +7,13 @@
 #   bash scripts/takecover_lfa_vs_ppo_pieces.sh report              # once all ten pieces are done
 #
 # `train` trains one seed of one variant in $RUNS/s<seed> (resumable: run it again after a stop) and, when
-# it finishes, packs its final params to $OUT/final/<variant>/s<seed>, the folder to commit. LFA's pieces
+# it finishes, packs its final params to $OUT/final/<variant>/s<seed>, the folder to commit, and evaluates
+# them there on 100 report-seed episodes (greedy; for LFA also sampled and uniformly random). LFA's pieces
 # start from $OUT/pieces/s<seed>: the five seeds' lockstep Stage 1, cut into one workdir per seed at its
 # end with bin/split.py and packed without replay (the random frames are collected again on resume and
-# checked against the piece's saved sha256). `report` merges each variant's pieces (bin/merge.py), evaluates
-# every seed's final params on 100 report-seed episodes (greedy for both; sampled and uniformly random for
-# LFA too) and writes the paired statistics and curves to $OUT.
+# checked against the piece's saved sha256). `report` merges each variant's pieces (bin/merge.py, which
+# carries the pieces' evaluations; any seed without one is evaluated then) and writes the paired statistics
+# and curves to $OUT.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-results/takecover/vs_ppo_stack}
@@ -30,7 +31,16 @@ case ${1:-} in
     python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants "$variant" --seeds "$seed" \
       --workdir "$runs/s$seed" --noprogress --config.train.total_steps="$steps" \
       --config.eval.every=$((steps / 10)) --config.log.pretrain_checkpoint_every=100
-    python bin/pack.py --workdir "$runs/s$seed/$variant" --out "$out/final/$variant/s$seed" --params_only
+    final=$out/final/$variant/s$seed
+    if [[ ! -d $final ]]; then
+      python bin/pack.py --workdir "$runs/s$seed/$variant" --out "$final" --params_only
+    fi
+    # The piece's 100-episode evaluations, in the session that trained it; merge carries them to the report.
+    policies="greedy"
+    if [[ $variant == joint ]]; then policies="greedy sample random"; fi
+    for policy in $policies; do
+      python bin/evaluate.py --workdir "$final" --all_seeds --policy "$policy" --episodes 100
+    done
     ;;
   report)
     merged=$runs/merged

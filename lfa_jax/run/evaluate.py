@@ -274,6 +274,54 @@ def _earlier_results(path: Path, head: dict) -> dict:
   return dict(old.get("results", {})) if same else {}
 
 
+# The fields of a final evaluation file that say how it was made; two files agreeing in them can be joined.
+_FINAL_EVAL_PROTOCOL = ("policy", "episodes", "seed_set", "max_steps", "algo", "env")
+
+
+def _final_eval_doc(head: dict, seeds: Sequence[int], results: dict) -> dict:
+  """A final evaluation file: `head`, the `results` of those `seeds` that have one (in `seeds`' order), their mean."""
+  done = [str(s) for s in seeds if str(s) in results]
+  means = [results[s]["mean"] for s in done]
+  return dict(head, complete=len(done) == len(seeds),
+              checkpoint_steps={s: results[s]["checkpoint_step"] for s in done},
+              results={s: results[s] for s in done},
+              mean=float(np.mean(means)) if means else None,
+              std=float(np.std(means, ddof=1)) if len(means) > 1 else None)
+
+
+def join_final_evals(sources: Sequence[Path], dest: Path, seeds: Sequence[int]) -> dict[str, dict]:
+  """The final evaluations of run folders with disjoint seeds, joined for their merge into `dest` (`layout.merge`).
+
+  For each name in any source's final_eval/ (greedy_100, ...), one file's contents holding
+  every source's per-seed results under that name, in the order of `seeds` (the merged
+  folder's); it is "complete" only when every seed has one. The evaluation is deterministic
+  and each seed keeps its params and episode seeds in `dest`, so `evaluate_all_seeds(dest, ...)`
+  keeps these results and evaluates only the seeds that have none. Files whose protocol
+  (policy, episodes, seed set, step cap, algo, env) differs between sources are errors.
+  Returns {name: contents}; writes nothing.
+  """
+  docs: dict[str, list[tuple[Path, dict]]] = {}
+  for src in sources:
+    for path in sorted((Path(src) / FINAL_EVAL_DIR).glob("*.json")):
+      try:
+        docs.setdefault(path.stem, []).append((path, json.loads(path.read_text())))
+      except json.JSONDecodeError as e:
+        raise ckpt_lib.CheckpointError(f"{path} is not valid JSON ({e}); evaluate that piece again or delete it")
+  joined = {}
+  for name, found in docs.items():
+    (first_path, first), results = found[0], {}
+    for path, doc in found:
+      diff = {k: (first.get(k), doc.get(k)) for k in _FINAL_EVAL_PROTOCOL if doc.get(k) != first.get(k)}
+      if diff:
+        raise ValueError(f"{path} and {first_path} were evaluated differently ({diff}); move one aside and "
+                         f"evaluate the merged folder: {final_eval_command(dest, *parse_final_eval_name(name))}")
+      results.update(doc.get("results", {}))
+    head = {k: v for k, v in first.items() if k not in ("complete", "checkpoint_steps", "results", "mean", "std")}
+    head.update(workdir=str(dest), seeds=list(seeds))
+    joined[name] = _final_eval_doc(head, seeds, results)
+  return joined
+
+
 def _seed_line(seed: int, r: dict, seed_set: str, note: str = "") -> str:
   where = ("no params" if r["checkpoint_step"] is None
            else f"checkpoint {r['checkpoint_step']} at env step {r['env_steps']}")
@@ -322,12 +370,7 @@ def evaluate_all_seeds(workdir, episodes: int = 100, policy: str = "greedy", see
   results = {}
 
   def write():
-    means = [results[str(s)]["mean"] for s in seeds if str(s) in results]
-    doc = dict(head, complete=len(results) == len(seeds),
-               checkpoint_steps={str(s): results[str(s)]["checkpoint_step"] for s in seeds if str(s) in results},
-               results={str(s): results[str(s)] for s in seeds if str(s) in results},
-               mean=float(np.mean(means)) if means else None,
-               std=float(np.std(means, ddof=1)) if len(means) > 1 else None)
+    doc = _final_eval_doc(head, seeds, results)
     ckpt_lib.write_json_atomic(path, doc)
     return doc
 

@@ -294,10 +294,14 @@ def merge(sources, dest: str | os.PathLike) -> dict:
   the seeds. The configs must agree in every field but `seed` (a piece's first seed) and
   `log.machine`. `dest` gets the first piece's config.json, every piece's seed_<s>/ folders,
   seeds.json with the seeds in the pieces' order, and summary.json with the pieces' wall-clock
-  added up and `merged_from` (each piece's folder, seeds, wall-clock and starts). Earlier
-  final evaluations are not carried over: evaluate the merged folder. Returns the summary.
+  added up and `merged_from` (each piece's folder, seeds, wall-clock and starts). The pieces'
+  final evaluations (final_eval/, `bin/evaluate.py --all_seeds`) are joined by name
+  (`evaluate.join_final_evals`), so a piece evaluated in the session that trained it need not
+  be evaluated again. Returns the summary.
   """
   import shutil
+
+  from lfa_jax.run import evaluate
 
   sources = [Path(src) for src in sources]
   dest = Path(dest)
@@ -327,6 +331,7 @@ def merge(sources, dest: str | os.PathLike) -> dict:
       details = "; ".join(f"{k}: {a!r} in {sources[0]}, {b!r} in {src}" for k, (a, b) in diff.items())
       raise ValueError(f"{src} was trained with another config than {sources[0]} ({details}); merge runs of one config")
   summaries = [read_summary(src) or {} for src in sources]
+  final_evals = evaluate.join_final_evals(sources, dest, seeds)
   dest.mkdir(parents=True, exist_ok=True)
   shutil.copy(sources[0] / ckpt_lib.CONFIG_FILE, dest / ckpt_lib.CONFIG_FILE)
   for src in sources:
@@ -342,6 +347,8 @@ def merge(sources, dest: str | os.PathLike) -> dict:
   summary["merged_from"] = [{"workdir": str(src), "seeds": read_seeds(src), "wall_s": piece.get("wall_s"),
                              "starts": piece.get("starts", [])} for src, piece in zip(sources, summaries)]
   ckpt_lib.write_json_atomic(dest / SUMMARY_FILE, summary)
+  for name, doc in final_evals.items():
+    ckpt_lib.write_json_atomic(dest / evaluate.FINAL_EVAL_DIR / f"{name}.json", doc)
   return summary
 
 

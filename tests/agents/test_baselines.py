@@ -400,15 +400,17 @@ def _tiny(name, **over):
   return c
 
 
-def test_seeds_trained_in_pieces_merge_into_the_run_of_all_of_them(tmp_path):
+def test_seeds_trained_in_pieces_merge_into_the_run_of_all_of_them(tmp_path, monkeypatch):
   """ppo_stack seeds 0 and 1 trained one at a time, packed params-only and merged, equal a lockstep run of both:
-  the same params to the bit, the same logs, and the same final evaluation returns."""
+  the same params to the bit, the same logs, and the same final evaluation returns. A piece's final evaluation,
+  made before the merge, is carried into the merged folder and not made again."""
   from lfa_jax.run import evaluate
   c = _tiny("smoke,ppo_stack")
   for name, seeds in (("both", [0, 1]), ("a", [0]), ("b", [1])):
     assert loop.train(c, str(tmp_path / name), seeds=seeds, progress=False)["stage"] == loop.DONE
   for name in ("both", "a", "b"):
     layout.pack(tmp_path / name, tmp_path / f"{name}_final", params_only=True)
+  piece_a = evaluate.evaluate_all_seeds(tmp_path / "a_final", episodes=2)  # b is left for after the merge
   merged = tmp_path / "merged"
   summary = layout.merge([tmp_path / "a_final", tmp_path / "b_final"], merged)
   assert layout.read_seeds(merged) == [0, 1] and [p["seeds"] for p in summary["merged_from"]] == [[0], [1]]
@@ -419,9 +421,21 @@ def test_seeds_trained_in_pieces_merge_into_the_run_of_all_of_them(tmp_path):
     chex.assert_trees_all_equal(jax.device_get(got), jax.device_get(want))
     strip = lambda rs: [{k: v for k, v in r.items() if not (k.endswith("_s") or k.startswith("time/"))} for r in rs]
     assert strip(layout.read_metrics(merged, seed)) == strip(layout.read_metrics(tmp_path / "both", seed))
+  carried = json.loads(evaluate.final_eval_path(merged, "greedy", 2).read_text())
+  assert (carried["complete"], carried["seeds"], carried["results"]) == (False, [0, 1], piece_a["results"])
   a = evaluate.evaluate_all_seeds(tmp_path / "both_final", episodes=2)
+  evaluated = []
+  real = evaluate.evaluate_baseline
+  monkeypatch.setattr(evaluate, "evaluate_baseline", lambda *args, **kw: evaluated.append(kw["seed_index"])
+                      or real(*args, **kw))
   b = evaluate.evaluate_all_seeds(merged, episodes=2)
+  assert evaluated == [1] and b["complete"]  # seed 0's result came from its piece
   assert {s: r["returns"] for s, r in a["results"].items()} == {s: r["returns"] for s, r in b["results"].items()}
+  assert b["mean"] == pytest.approx(a["mean"])
+  evaluate.evaluate_all_seeds(tmp_path / "b_final", episodes=2, max_steps=50)  # another step cap than a's
+  with pytest.raises(ValueError, match="evaluated differently.*max_steps"):
+    layout.merge([tmp_path / "a_final", tmp_path / "b_final"], tmp_path / "bad4")
+  assert not (tmp_path / "bad4").exists()
   with pytest.raises(ValueError, match="disjoint seeds"):
     layout.merge([tmp_path / "a_final", tmp_path / "both_final"], tmp_path / "bad")
   with pytest.raises(ckpt_lib.CheckpointError, match="holds checkpoints"):
