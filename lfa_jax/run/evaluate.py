@@ -27,11 +27,12 @@ import numpy as np
 
 from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax.run import export
+from lfa_jax.run import layout
 
 SEED_SETS = ("report", "select")
 POLICIES = (*export.POLICIES, "random")
 # Per-seed final evaluations of a workdir: <workdir>/final_eval/<name>.json, one file per policy, episodes and seed set.
-FINAL_EVAL_DIR = "final_eval"
+FINAL_EVAL_DIR = layout.FINAL_EVAL_DIR
 _FINAL_EVAL_NAME = re.compile(r"(?P<policy>[a-z]+)_(?P<episodes>[0-9]+)(?:_(?P<seed_set>[a-z]+))?")
 
 
@@ -65,7 +66,6 @@ def saved_algo(workdir) -> str:
 
 def _seed_index(workdir, seed_index: Optional[int]) -> int:
   """The seed position to load: required for a workdir of several seeds, 0 (its only seed) otherwise."""
-  from lfa_jax.run import layout
   seeds = layout.read_seeds(workdir) if (Path(workdir) / ckpt_lib.CONFIG_FILE).exists() else [None]
   if seed_index is None:
     if len(seeds) > 1:
@@ -157,7 +157,6 @@ def evaluate_baseline(workdir, seeds: Optional[Sequence[int]] = None, episodes: 
   from lfa_jax.run import evaluation
   from lfa_jax.nets import networks as nets
   from lfa_jax.data import framestack
-  from lfa_jax.run import layout
   config, params, source = layout.load_params(workdir, seed_index, step)
   algo = config.algo
   mod = agents.module(algo)
@@ -185,7 +184,6 @@ def evaluate_random(workdir, episodes: int = 10, seeds: Optional[Sequence[int]] 
   from lfa_jax import envs as envs_lib
   from lfa_jax.run import evaluation
   from lfa_jax.nets import networks as nets
-  from lfa_jax.run import layout
   from lfa_jax.run import seeds as seeds_lib
   config = ckpt_lib.load_config(workdir)
   if (Path(workdir) / layout.SEEDS_FILE).exists():
@@ -236,7 +234,6 @@ def final_eval_command(workdir, policy: str, episodes: int, seed_set: str = "rep
 
 def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
   """(number, env steps) of the latest finished checkpoint holding `seed`: its final params, not the best."""
-  from lfa_jax.run import layout
   record = layout.packed_params_record(workdir, seed)
   if record is not None:  # a params-only pack: the checkpoint its params came from
     return int(record["checkpoint_step"]), int(record["env_steps"])
@@ -255,7 +252,6 @@ def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
 def _episode_seeds(workdir, seed: int, seed_set: str, episodes: int) -> list[int]:
   """The evaluation seeds of training seed `seed` (those every policy of it is evaluated on)."""
   from lfa_jax.run import evaluation
-  from lfa_jax.run import layout
   from lfa_jax.run import seeds as seeds_lib
   try:
     root, _ = layout.checkpoint_root(workdir, seed)
@@ -272,54 +268,6 @@ def _earlier_results(path: Path, head: dict) -> dict:
     return {}
   same = all(old.get(k) == head[k] for k in ("policy", "episodes", "seed_set", "max_steps", "algo"))
   return dict(old.get("results", {})) if same else {}
-
-
-# The fields of a final evaluation file that say how it was made; two files agreeing in them can be joined.
-_FINAL_EVAL_PROTOCOL = ("policy", "episodes", "seed_set", "max_steps", "algo", "env")
-
-
-def _final_eval_doc(head: dict, seeds: Sequence[int], results: dict) -> dict:
-  """A final evaluation file: `head`, the `results` of those `seeds` that have one (in `seeds`' order), their mean."""
-  done = [str(s) for s in seeds if str(s) in results]
-  means = [results[s]["mean"] for s in done]
-  return dict(head, complete=len(done) == len(seeds),
-              checkpoint_steps={s: results[s]["checkpoint_step"] for s in done},
-              results={s: results[s] for s in done},
-              mean=float(np.mean(means)) if means else None,
-              std=float(np.std(means, ddof=1)) if len(means) > 1 else None)
-
-
-def join_final_evals(sources: Sequence[Path], dest: Path, seeds: Sequence[int]) -> dict[str, dict]:
-  """The final evaluations of run folders with disjoint seeds, joined for their merge into `dest` (`layout.merge`).
-
-  For each name in any source's final_eval/ (greedy_100, ...), one file's contents holding
-  every source's per-seed results under that name, in the order of `seeds` (the merged
-  folder's); it is "complete" only when every seed has one. The evaluation is deterministic
-  and each seed keeps its params and episode seeds in `dest`, so `evaluate_all_seeds(dest, ...)`
-  keeps these results and evaluates only the seeds that have none. Files whose protocol
-  (policy, episodes, seed set, step cap, algo, env) differs between sources are errors.
-  Returns {name: contents}; writes nothing.
-  """
-  docs: dict[str, list[tuple[Path, dict]]] = {}
-  for src in sources:
-    for path in sorted((Path(src) / FINAL_EVAL_DIR).glob("*.json")):
-      try:
-        docs.setdefault(path.stem, []).append((path, json.loads(path.read_text())))
-      except json.JSONDecodeError as e:
-        raise ckpt_lib.CheckpointError(f"{path} is not valid JSON ({e}); evaluate that piece again or delete it")
-  joined = {}
-  for name, found in docs.items():
-    (first_path, first), results = found[0], {}
-    for path, doc in found:
-      diff = {k: (first.get(k), doc.get(k)) for k in _FINAL_EVAL_PROTOCOL if doc.get(k) != first.get(k)}
-      if diff:
-        raise ValueError(f"{path} and {first_path} were evaluated differently ({diff}); move one aside and "
-                         f"evaluate the merged folder: {final_eval_command(dest, *parse_final_eval_name(name))}")
-      results.update(doc.get("results", {}))
-    head = {k: v for k, v in first.items() if k not in ("complete", "checkpoint_steps", "results", "mean", "std")}
-    head.update(workdir=str(dest), seeds=list(seeds))
-    joined[name] = _final_eval_doc(head, seeds, results)
-  return joined
 
 
 def _seed_line(seed: int, r: dict, seed_set: str, note: str = "") -> str:
@@ -349,7 +297,6 @@ def evaluate_all_seeds(workdir, episodes: int = 100, policy: str = "greedy", see
     results {seed: {checkpoint_step, env_steps, source, episode_seeds, returns, mean, std}},
     mean / std (ddof=1; null for one seed) of the per-seed means.
   """
-  from lfa_jax.run import layout
   check_request(episodes, max_steps, None)
   if seed_set not in SEED_SETS:
     raise ValueError(f"--seed_set must be one of {SEED_SETS}, got {seed_set!r}")
@@ -370,7 +317,7 @@ def evaluate_all_seeds(workdir, episodes: int = 100, policy: str = "greedy", see
   results = {}
 
   def write():
-    doc = _final_eval_doc(head, seeds, results)
+    doc = layout.final_eval_doc(head, seeds, results)
     ckpt_lib.write_json_atomic(path, doc)
     return doc
 

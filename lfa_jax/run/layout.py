@@ -21,11 +21,14 @@ import os
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
+
 from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax.run import metrics as metrics_lib
 
 SEEDS_FILE = "seeds.json"
 SUMMARY_FILE = "summary.json"
+DONE = "done"  # the stage a finished run's checkpoints record (lfa_jax.run.loop.DONE)
 # A finished run packed with its final params alone (pack(params_only=True)) has no checkpoints/;
 # each seed_<s>/ holds params/ (orbax, params only) and params.json (the checkpoint they came from).
 PARAMS_DIR = "params"
@@ -252,8 +255,6 @@ def _pack_params(src: Path, dest: Path, runs: list) -> dict:
 
   import jax
 
-  from lfa_jax.run import loop
-
   latest = {}
   for run in runs:
     checkpointer = ckpt_lib.Checkpointer(run, create=False)
@@ -262,7 +263,7 @@ def _pack_params(src: Path, dest: Path, runs: list) -> dict:
       host = checkpointer.restore_host(step)
     finally:
       checkpointer.close()
-    if host.get("stage") != loop.DONE:
+    if host.get("stage") != DONE:
       raise ckpt_lib.CheckpointError(
           f"{run} is not finished (its latest checkpoint {step} is in stage {host.get('stage')!r}, env step "
           f"{host.get('env_steps')}): a params-only copy cannot resume it; pack it without --params_only")
@@ -296,12 +297,10 @@ def merge(sources, dest: str | os.PathLike) -> dict:
   seeds.json with the seeds in the pieces' order, and summary.json with the pieces' wall-clock
   added up and `merged_from` (each piece's folder, seeds, wall-clock and starts). The pieces'
   final evaluations (final_eval/, `bin/evaluate.py --all_seeds`) are joined by name
-  (`evaluate.join_final_evals`), so a piece evaluated in the session that trained it need not
+  (`join_final_evals`), so a piece evaluated in the session that trained it need not
   be evaluated again. Returns the summary.
   """
   import shutil
-
-  from lfa_jax.run import evaluate
 
   sources = [Path(src) for src in sources]
   dest = Path(dest)
@@ -331,7 +330,7 @@ def merge(sources, dest: str | os.PathLike) -> dict:
       details = "; ".join(f"{k}: {a!r} in {sources[0]}, {b!r} in {src}" for k, (a, b) in diff.items())
       raise ValueError(f"{src} was trained with another config than {sources[0]} ({details}); merge runs of one config")
   summaries = [read_summary(src) or {} for src in sources]
-  final_evals = evaluate.join_final_evals(sources, dest, seeds)
+  final_evals = join_final_evals(sources, dest, seeds)
   dest.mkdir(parents=True, exist_ok=True)
   shutil.copy(sources[0] / ckpt_lib.CONFIG_FILE, dest / ckpt_lib.CONFIG_FILE)
   for src in sources:
@@ -348,8 +347,60 @@ def merge(sources, dest: str | os.PathLike) -> dict:
                              "starts": piece.get("starts", [])} for src, piece in zip(sources, summaries)]
   ckpt_lib.write_json_atomic(dest / SUMMARY_FILE, summary)
   for name, doc in final_evals.items():
-    ckpt_lib.write_json_atomic(dest / evaluate.FINAL_EVAL_DIR / f"{name}.json", doc)
+    ckpt_lib.write_json_atomic(dest / FINAL_EVAL_DIR / f"{name}.json", doc)
   return summary
+
+
+# Per-seed final evaluations of a run (bin/evaluate.py --all_seeds): <run>/final_eval/<name>.json, one file a
+# policy, episode count and seed set; lfa_jax.run.evaluate writes them.
+FINAL_EVAL_DIR = "final_eval"
+# The fields of a final evaluation file that say how it was made; two files agreeing in them can be joined.
+_FINAL_EVAL_PROTOCOL = ("policy", "episodes", "seed_set", "max_steps", "algo", "env")
+
+
+def final_eval_doc(head: dict, seeds, results: dict) -> dict:
+  """A final evaluation file: `head`, the `results` of those `seeds` that have one (in `seeds`' order), their mean."""
+  done = [str(s) for s in seeds if str(s) in results]
+  means = [results[s]["mean"] for s in done]
+  return dict(head, complete=len(done) == len(seeds),
+              checkpoint_steps={s: results[s]["checkpoint_step"] for s in done},
+              results={s: results[s] for s in done},
+              mean=float(np.mean(means)) if means else None,
+              std=float(np.std(means, ddof=1)) if len(means) > 1 else None)
+
+
+def join_final_evals(sources, dest: Path, seeds) -> dict[str, dict]:
+  """The final evaluations of run folders with disjoint seeds, joined for their merge into `dest` (`merge`).
+
+  For each name in any source's final_eval/ (greedy_100, ...), one file's contents holding
+  every source's per-seed results under that name, in the order of `seeds` (the merged
+  folder's); it is "complete" only when every seed has one. The evaluation is deterministic
+  and each seed keeps its params and episode seeds in `dest`, so `evaluate.evaluate_all_seeds(dest, ...)`
+  keeps these results and evaluates only the seeds that have none. Files whose protocol
+  (policy, episodes, seed set, step cap, algo, env) differs between sources are errors.
+  Returns {name: contents}; writes nothing.
+  """
+  docs: dict[str, list[tuple[Path, dict]]] = {}
+  for src in sources:
+    for path in sorted((Path(src) / FINAL_EVAL_DIR).glob("*.json")):
+      try:
+        docs.setdefault(path.stem, []).append((path, json.loads(path.read_text())))
+      except json.JSONDecodeError as e:
+        raise ckpt_lib.CheckpointError(f"{path} is not valid JSON ({e}); evaluate that piece again or delete it")
+  joined = {}
+  for name, found in docs.items():
+    (first_path, first), results = found[0], {}
+    for path, doc in found:
+      diff = {k: (first.get(k), doc.get(k)) for k in _FINAL_EVAL_PROTOCOL if doc.get(k) != first.get(k)}
+      if diff:
+        raise ValueError(f"{path} and {first_path} were evaluated differently ({diff}); move one aside and "
+                         f"evaluate the merged folder: bin/evaluate.py --workdir {dest} --all_seeds "
+                         f"--policy {first.get('policy')} --episodes {first.get('episodes')}")
+      results.update(doc.get("results", {}))
+    head = {k: v for k, v in first.items() if k not in ("complete", "checkpoint_steps", "results", "mean", "std")}
+    head.update(workdir=str(dest), seeds=list(seeds))
+    joined[name] = final_eval_doc(head, seeds, results)
+  return joined
 
 
 SPLIT_FROM_FILE = "split_from.json"
@@ -372,7 +423,6 @@ def split(src: str | os.PathLike, dest: str | os.PathLike, seeds, step: Optional
 
   import jax
   import jax.numpy as jnp
-  import numpy as np
 
   from lfa_jax import agents
   from lfa_jax.run import seeds as seeds_lib

@@ -46,7 +46,7 @@ from lfa_jax.run import seeds as seeds_lib
 
 log = logging.getLogger(__name__)
 
-DONE = "done"  # the stage name of a finished run
+DONE = layout.DONE  # the stage name of a finished run
 
 
 class StepOut(NamedTuple):
