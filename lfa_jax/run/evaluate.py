@@ -261,13 +261,12 @@ def _episode_seeds(workdir, seed: int, seed_set: str, episodes: int) -> list[int
 
 
 def _earlier_results(path: Path, head: dict) -> dict:
-  """The per-seed results of an earlier file at `path` written with the same policy, episodes, seed set and cap."""
+  """The per-seed results of an earlier file at `path` made the same way (`layout.protocol_diff`); {} if not."""
   try:
     old = json.loads(path.read_text())
   except (OSError, json.JSONDecodeError):
     return {}
-  same = all(old.get(k) == head[k] for k in ("policy", "episodes", "seed_set", "max_steps", "algo"))
-  return dict(old.get("results", {})) if same else {}
+  return {} if layout.protocol_diff(old, head) else dict(old.get("results", {}))
 
 
 def _seed_line(seed: int, r: dict, seed_set: str, note: str = "") -> str:

@@ -358,6 +358,11 @@ FINAL_EVAL_DIR = "final_eval"
 _FINAL_EVAL_PROTOCOL = ("policy", "episodes", "seed_set", "max_steps", "algo", "env")
 
 
+def protocol_diff(a: dict, b: dict) -> dict:
+  """{field: (a's, b's)} for each field of how two final evaluation files were made that differs; {} if none."""
+  return {k: (a.get(k), b.get(k)) for k in _FINAL_EVAL_PROTOCOL if a.get(k) != b.get(k)}
+
+
 def final_eval_doc(head: dict, seeds, results: dict) -> dict:
   """A final evaluation file: `head`, the `results` of those `seeds` that have one (in `seeds`' order), their mean."""
   done = [str(s) for s in seeds if str(s) in results]
@@ -391,7 +396,7 @@ def join_final_evals(sources, dest: Path, seeds) -> dict[str, dict]:
   for name, found in docs.items():
     (first_path, first), results = found[0], {}
     for path, doc in found:
-      diff = {k: (first.get(k), doc.get(k)) for k in _FINAL_EVAL_PROTOCOL if doc.get(k) != first.get(k)}
+      diff = protocol_diff(first, doc)
       if diff:
         raise ValueError(f"{path} and {first_path} were evaluated differently ({diff}); move one aside and "
                          f"evaluate the merged folder: bin/evaluate.py --workdir {dest} --all_seeds "

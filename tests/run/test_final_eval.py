@@ -139,6 +139,10 @@ def test_a_second_run_keeps_matching_seeds_and_redoes_stale_ones(lfa_run, monkey
   path.write_text(json.dumps(stale))
   again = evaluate.evaluate_all_seeds(workdir, 2, "random")
   assert again == first and len(calls) == 2
+  # A file made on another environment (or with another cap, policy, ...) keeps nothing.
+  other_env = dict(first, env="carracing")
+  path.write_text(json.dumps(other_env))
+  assert evaluate.evaluate_all_seeds(workdir, 2, "random") == first and len(calls) == 4
 
 
 def test_a_baseline_workdir_evaluates_every_seed_greedily(tmp_path):
