@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from lfa_jax import agents
+from lfa_jax import agents, hardware
 from lfa_jax.agents import lfa as lfa_agent
 from lfa_jax.envs import toy
 from lfa_jax.presets import load_config_file
@@ -51,21 +51,47 @@ def _loop(config, workdir, **kwargs) -> loop.Loop:
   return loop.Loop(agents.make_agent, config, str(workdir), progress=False, **kwargs)
 
 
+# The toy task is learned by about 16k of the smoke config's 24,576 steps (train return 28 to 29 of
+# 31.5 from there on), so the learning check stops at 16,384, its second evaluation.
+LEARNING_STEPS = 16_384
+
+
+def _optimised_env() -> dict:
+  """The environment for a child process, without the suite's `--xla_backend_optimization_level=0`.
+
+  A learning run spends its time running steps, not compiling them, and runs about a quarter faster
+  at XLA's default optimisation level (the rest of the suite is the other way round).
+  """
+  flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                   if not f.startswith("--xla_backend_optimization_level"))
+  return dict(os.environ, XLA_FLAGS=flags, PYTHONUNBUFFERED="1")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
 def test_smoke_config_learns_the_toy_task(tmp_path, compute_dtype):
   """Joint LFA must beat random (16 of 31.5) by a wide margin on a task a single frame cannot solve.
 
-  bfloat16 is what the cpu configs compute in: it must not cost the learning.
+  bfloat16 is what the cpu configs compute in where the CPU (or an accelerator) has it natively: it
+  must not cost the learning there. Where bf16 would be emulated the cpu configs compute in float32
+  (`compute_dtype='auto'`), and the bf16 run, twice as slow and never used, is skipped; its numerics
+  are checked against float32 layer by layer in tests/nets.
   """
-  c = load_config_file("smoke")
-  c.net.compute_dtype = compute_dtype
-  summary = loop.train(c, str(tmp_path / "joint"), progress=False)
-  best, last = summary["best_eval"][str(c.seed)], summary["last_eval"][str(c.seed)]
-  late = np.mean(_train_returns(tmp_path / "joint")[-12:])
+  if compute_dtype == "bfloat16" and hardware.resolve_compute_dtype("auto") != "bfloat16":
+    pytest.skip("bf16 is emulated on this CPU, where compute_dtype='auto' picks float32")
+  wd = tmp_path / "joint"
+  cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke",
+         "--workdir", str(wd), "--noprogress", f"--config.net.compute_dtype={compute_dtype}",
+         f"--config.train.total_steps={LEARNING_STEPS}"]
+  done = subprocess.run(cmd, env=_optimised_env(), capture_output=True, text=True, timeout=1200)
+  assert done.returncode == 0, done.stderr[-2000:]
+  summary = layout.read_summary(wd)
+  seed = str(ckpt_lib.load_config(wd).seed)
+  best, last = summary["best_eval"][seed], summary["last_eval"][seed]
+  late = np.mean(_train_returns(wd)[-12:])
   random_return = toy.random_return()
   print(f"joint: best eval {best:.2f}, last eval {last:.2f}, late train return {late:.2f}, random {random_return}")
-  assert summary["env_steps"] == c.train.total_steps
+  assert summary["env_steps"] == LEARNING_STEPS and ckpt_lib.load_config(wd).net.compute_dtype == compute_dtype
   assert best > random_return + 5.0
   assert late > random_return + 4.0
 
