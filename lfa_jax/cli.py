@@ -7,7 +7,8 @@
 * `USER_ERRORS` raised by `main` (a bad config value, an unusable workdir or checkpoint,
   a missing file) become one line too. Anything else is a bug and keeps its traceback.
 
-Either way the process exits 2, without orbax's "Event loop is closed" noise at shutdown.
+Either way the process exits 2, without orbax's "Event loop is closed" noise: not at shutdown,
+and not from its background threads when a restore fails (`quiet_unraisable`).
 Set LFA_TRACEBACK=1 to get the full traceback of an error from `main` instead. `--help` exits 0.
 
 Flags are absl's. `define_config_flag` is the one definition of `--config` (the experiment
@@ -124,6 +125,26 @@ def quiet_exit(status: int) -> None:
   os._exit(status)
 
 
+def _is_closed_loop_noise(exc: Optional[BaseException]) -> bool:
+  return isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
+
+
+def quiet_unraisable(hook=None):
+  """A `sys.unraisablehook` that drops asyncio's "Event loop is closed" and hands the rest to `hook`.
+
+  When orbax fails to restore a corrupt checkpoint, a callback of its I/O threads can still
+  fire on the event loop the failed restore has closed; Python then prints that RuntimeError
+  as an "exception ignored" traceback beside the one-line error, at a moment that depends on
+  the threads' timing. It says nothing about the user's mistake, so the scripts drop it.
+  """
+  hook = hook or sys.__unraisablehook__
+
+  def filtered(unraisable) -> None:
+    if not _is_closed_loop_noise(getattr(unraisable, "exc_value", None)):
+      hook(unraisable)
+  return filtered
+
+
 def call(fn, *args, user_errors=(), **kwargs):
   """`fn(*args, **kwargs)`'s exit status: what it returns or, for one of USER_ERRORS (or `user_errors`) it
   raises, EXIT_USAGE after its `error: ...` line (LFA_TRACEBACK=1: raised instead)."""
@@ -137,6 +158,8 @@ def call(fn, *args, user_errors=(), **kwargs):
 
 def run(main, user_errors=()) -> None:
   """`app.run(main)` with one-line errors (module docstring); `user_errors`: more exception types to treat so."""
+  sys.unraisablehook = quiet_unraisable(sys.unraisablehook)
+
   def wrapped(argv):
     status = call(main, argv, user_errors=user_errors)
     if status == EXIT_USAGE:
