@@ -85,13 +85,13 @@ def test_smoke_config_learns_the_toy_task(tmp_path, compute_dtype):
          f"--config.train.total_steps={LEARNING_STEPS}"]
   done = subprocess.run(cmd, env=_optimised_env(), capture_output=True, text=True, timeout=1200)
   assert done.returncode == 0, done.stderr[-2000:]
-  summary = layout.read_summary(wd)
-  seed = str(ckpt_lib.load_config(wd).seed)
+  summary, saved = layout.read_summary(wd), ckpt_lib.load_config(wd)
+  seed = str(saved.seed)
   best, last = summary["best_eval"][seed], summary["last_eval"][seed]
   late = np.mean(_train_returns(wd)[-12:])
   random_return = toy.random_return()
   print(f"joint: best eval {best:.2f}, last eval {last:.2f}, late train return {late:.2f}, random {random_return}")
-  assert summary["env_steps"] == LEARNING_STEPS and ckpt_lib.load_config(wd).net.compute_dtype == compute_dtype
+  assert summary["env_steps"] == LEARNING_STEPS and saved.net.compute_dtype == compute_dtype
   assert best > random_return + 5.0
   assert late > random_return + 4.0
 
