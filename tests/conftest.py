@@ -12,20 +12,24 @@ copies the shared params into new buffers first.
 Rank promotion is set to raise for the whole suite: an implicit [A] against
 [B, A] broadcast is an error here, so the code must spell broadcasts out.
 XLA compiles at backend optimisation level 0 (see below; LFA_TEST_XLA_OPT=1
-turns that off).
+turns that off), and every compiled executable goes to a persistent cache shared
+by the pytest workers and the `bin/` processes the tests start, for this pytest
+run only (LFA_TEST_XLA_CACHE=0 turns that off).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
+import tempfile
 
 # Compile time, not run time, is what these tests spend: LLVM at -O0 halves it
 # (the suite's wall time on 2 shared cores drops from ~200 s to ~90 s). Set
 # before jax starts its backend; LFA_TEST_XLA_OPT=1 keeps XLA's default level.
-if os.environ.get("LFA_TEST_XLA_OPT", "0") != "1" and "xla_backend_optimization_level" not in os.environ.get(
-    "XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+_OPT_FLAG = "--xla_backend_optimization_level"
+if os.environ.get("LFA_TEST_XLA_OPT", "0") != "1" and _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_OPT_FLAG}=0").strip()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -34,6 +38,29 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# Many tests compile the same programs: each new Learner jits its own closures, and each
+# `bin/train.py` a test starts compiles the smoke config again. A persistent compilation
+# cache turns those into cache reads (a repeated smoke run takes 22 s of CPU instead of 56 s).
+# The first process to import this file (pytest, or xdist's controller) makes the directory
+# and removes it at the end; the workers and the child processes inherit it through the
+# environment. A cache hit still fires jax's backend-compile event, so the compile counting
+# below is unchanged.
+_XLA_CACHE_VAR = "LFA_TEST_XLA_CACHE"
+_OWN_XLA_CACHE = None
+if os.environ.get(_XLA_CACHE_VAR) != "0":
+  if not os.environ.get(_XLA_CACHE_VAR):
+    _OWN_XLA_CACHE = os.environ[_XLA_CACHE_VAR] = tempfile.mkdtemp(prefix="lfa-jax-test-xla-cache-")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_XLA_CACHE_VAR]
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+  jax.config.update("jax_compilation_cache_dir", os.environ[_XLA_CACHE_VAR])
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def pytest_unconfigure(config):
+  del config
+  if _OWN_XLA_CACHE:
+    shutil.rmtree(_OWN_XLA_CACHE, ignore_errors=True)
 
 from lfa_jax import config as config_lib  # noqa: E402  (after the rank-promotion switch)
 from lfa_jax.agents import learner as learner_lib  # noqa: E402
@@ -82,6 +109,17 @@ def config() -> ml_collections.ConfigDict:
 def make_config():
   """make_config(**net_overrides) -> a fresh small config."""
   return small_config
+
+
+@pytest.fixture
+def optimised_env() -> dict:
+  """The environment for a child process, without the suite's XLA optimisation level 0.
+
+  A learning run spends its time running steps, not compiling them, and runs about a quarter faster
+  at XLA's default optimisation level (the rest of the suite is the other way round).
+  """
+  flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_OPT_FLAG))
+  return dict(os.environ, XLA_FLAGS=flags, PYTHONUNBUFFERED="1")
 
 
 @pytest.fixture

@@ -56,20 +56,9 @@ def _loop(config, workdir, **kwargs) -> loop.Loop:
 LEARNING_STEPS = 16_384
 
 
-def _optimised_env() -> dict:
-  """The environment for a child process, without the suite's `--xla_backend_optimization_level=0`.
-
-  A learning run spends its time running steps, not compiling them, and runs about a quarter faster
-  at XLA's default optimisation level (the rest of the suite is the other way round).
-  """
-  flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                   if not f.startswith("--xla_backend_optimization_level"))
-  return dict(os.environ, XLA_FLAGS=flags, PYTHONUNBUFFERED="1")
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
-def test_smoke_config_learns_the_toy_task(tmp_path, compute_dtype):
+def test_smoke_config_learns_the_toy_task(tmp_path, compute_dtype, optimised_env):
   """Joint LFA must beat random (16 of 31.5) by a wide margin on a task a single frame cannot solve.
 
   bfloat16 is what the cpu configs compute in where the CPU (or an accelerator) has it natively: it
@@ -83,7 +72,7 @@ def test_smoke_config_learns_the_toy_task(tmp_path, compute_dtype):
   cmd = [sys.executable, str(ROOT / "bin" / "train.py"), "--config", f"{ROOT / 'configs' / 'experiment.py'}:smoke",
          "--workdir", str(wd), "--noprogress", f"--config.net.compute_dtype={compute_dtype}",
          f"--config.train.total_steps={LEARNING_STEPS}"]
-  done = subprocess.run(cmd, env=_optimised_env(), capture_output=True, text=True, timeout=1200)
+  done = subprocess.run(cmd, env=optimised_env, capture_output=True, text=True, timeout=1200)
   assert done.returncode == 0, done.stderr[-2000:]
   summary, saved = layout.read_summary(wd), ckpt_lib.load_config(wd)
   seed = str(saved.seed)
