@@ -45,7 +45,8 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # The first process to import this file (pytest, or xdist's controller) makes the directory
 # and removes it at the end; the workers and the child processes inherit it through the
 # environment. A cache hit still fires jax's backend-compile event, so the compile counting
-# below is unchanged.
+# below is unchanged. A size limit makes jax lock each read and write with `filelock`, so no
+# process reads an entry another one is still writing.
 _XLA_CACHE_VAR = "LFA_TEST_XLA_CACHE"
 _OWN_XLA_CACHE = None
 if os.environ.get(_XLA_CACHE_VAR) != "0":
@@ -53,19 +54,23 @@ if os.environ.get(_XLA_CACHE_VAR) != "0":
     _OWN_XLA_CACHE = os.environ[_XLA_CACHE_VAR] = tempfile.mkdtemp(prefix="lfa-jax-test-xla-cache-")
   os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_XLA_CACHE_VAR]
   os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+  os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(8 << 30)
   jax.config.update("jax_compilation_cache_dir", os.environ[_XLA_CACHE_VAR])
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-
-
-def pytest_unconfigure(config):
-  del config
-  if _OWN_XLA_CACHE:
-    shutil.rmtree(_OWN_XLA_CACHE, ignore_errors=True)
+  jax.config.update("jax_compilation_cache_max_size", 8 << 30)
 
 from lfa_jax import config as config_lib  # noqa: E402  (after the rank-promotion switch)
 from lfa_jax.agents import learner as learner_lib  # noqa: E402
 from lfa_jax.nets import networks as nets  # noqa: E402
 from lfa_jax.rl import losses  # noqa: E402
+
+
+def pytest_unconfigure(config):
+  """Remove the compilation cache this process made (xdist's workers leave it to the controller)."""
+  del config
+  if _OWN_XLA_CACHE:
+    shutil.rmtree(_OWN_XLA_CACHE, ignore_errors=True)
+
 
 SMALL_OBS = (16, 16, 1)
 DISCRETE = nets.ActionSpec("discrete", 3)
