@@ -19,6 +19,8 @@ VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
 SEED_EXECS = ("auto", "vmap", "map", "loop")
 ALGOS = ("lfa", "ppo_stack", "sac_stack")
 INPUT_NORMS = ("none", "frame")
+# How in-training evaluations act (eval.policy); the same names as `bin/evaluate.py --policy`.
+EVAL_POLICIES = ("greedy", "sample")
 # Fields whose default changed after workdirs were written, with the value that a saved
 # config without the field ran with (used when an older workdir is loaded).
 LEGACY_VALUES = {"net.input_norm": "none"}
@@ -180,8 +182,13 @@ def default_config() -> ml_collections.ConfigDict:
   c.eval = ml_collections.ConfigDict()
   # Environment steps between evaluations.
   c.eval.every = 10_000
-  # Deterministic episodes per evaluation.
+  # Episodes per evaluation.
   c.eval.episodes = 10
+  # How the in-training evaluations (which choose the best checkpoint) act: 'greedy' (the policy's
+  # mode: argmax, or the Gaussian's mean) or 'sample' (LFA only: the policy's own distribution,
+  # without exploration noise, as `bin/evaluate.py --policy sample`). A continuous policy whose std
+  # stays wide can drive well sampled and badly at its mean.
+  c.eval.policy = "greedy"
   # Added to the seed for evaluation environments, so they never repeat training ones.
   c.eval.seed_offset = 1_000_003
   # Held-out random-policy frames for the representation-health metrics (rep/*) at each evaluation; 0: off.
@@ -362,6 +369,12 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
     raise ValueError(f"loss.free_bits must be >= 0 nats per dimension, got {loss['free_bits']!r}")
   if net.get("input_norm", "none") not in INPUT_NORMS:
     raise ValueError(f"net.input_norm must be one of {INPUT_NORMS}, got {net['input_norm']!r}")
+  eval_policy = config.get("eval", {}).get("policy", "greedy")
+  if eval_policy not in EVAL_POLICIES:
+    raise ValueError(f"eval.policy must be one of {EVAL_POLICIES}, got {eval_policy!r}")
+  if eval_policy != "greedy" and algo != "lfa":
+    raise ValueError(f"eval.policy {eval_policy!r} is for algo 'lfa'; the baselines ({algo!r} here) evaluate their "
+                     f"greedy policy: leave eval.policy at 'greedy'")
   return config
 
 

@@ -203,7 +203,8 @@ class Agent:
         pretrain_step=lambda s, b: learner_lib.rep_step(s, b, None, cfg),
         representation_update=lambda s, b, p: learner_lib.rep_step(s, b, p, cfg),
         ppo_update=lambda s, r: learner_lib.ppo_step(s, r, cfg))
-    self.act_deterministic = act_fn(True)
+    self.eval_policy = str(config.eval.get("policy", "greedy"))
+    self.act_eval = act_fn(self.eval_policy == "greedy")
     self.runs: list[SeedHost] = []
     try:
       for c in self.configs:
@@ -241,8 +242,13 @@ class Agent:
     return seeds_lib.unstack(state.params, self.n)
 
   def evaluate(self, state, seed_set: str = "select") -> list[np.ndarray]:
-    return [evaluation.evaluate(p, run.eval_env_fn, evaluation.env_seeds(run.config, seed_set), self.act_deterministic)
-            for run, p in zip(self.runs, self.params(state))]
+    """Each seed's returns on `seed_set`, acting by `eval.policy`; 'sample' draws with the keys that
+    `bin/evaluate.py --policy sample` uses on the same episode seeds, so the two agree."""
+    returns = []
+    for run, p in zip(self.runs, self.params(state)):
+      seeds = evaluation.env_seeds(run.config, seed_set)
+      returns.append(evaluation.evaluate(p, run.eval_env_fn, seeds, self.act_eval, key=evaluation.episode_key(seeds)))
+    return returns
 
   def on_evaluate(self, state, env_steps: int) -> list[dict]:
     return self._health(state, env_steps)

@@ -136,6 +136,11 @@ def run_episodes(policy, env_fn: Callable[[int], object], seeds: Sequence[int], 
       env.close()
 
 
+def episode_key(seeds: Sequence[int]) -> jax.Array:
+  """The sampled policy's key for a set of episodes: fixed by the first episode seed (0 for none)."""
+  return jax.random.PRNGKey(int(seeds[0]) if len(seeds) else 0)
+
+
 def evaluate(params: nets.Params, env_fn: Callable[[int], object], seeds: Sequence[int], act_fn,
              max_steps: int = 100_000, on_frame: Callable | None = None, key: jax.Array | None = None) -> np.ndarray:
   """Returns [K] of LFA's policy (`LatentPolicy(params, act_fn, key)`), one episode per seed (`run_episodes`)."""

@@ -13,7 +13,6 @@ import os
 from pathlib import Path
 from typing import Optional, Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -57,7 +56,7 @@ class Agent:
     recorder = _VideoRecorder(self.params) if video else None
     returns = evaluation.evaluate(self.params, envs_lib.make_env_fn(self.config), seeds, act, max_steps=max_steps,
                                   on_frame=recorder.add if recorder else None,
-                                  key=jax.random.PRNGKey(int(seeds[0]) if len(seeds) else 0))
+                                  key=evaluation.episode_key(seeds))
     if recorder:
       recorder.write(video)
     return {"env": self.config.env_name, "source": self.source, "policy": policy, "seed_set": seed_set,
