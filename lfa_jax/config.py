@@ -19,7 +19,7 @@ VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
 SEED_EXECS = ("auto", "vmap", "map", "loop")
 ALGOS = ("lfa", "ppo_stack", "sac_stack")
 INPUT_NORMS = ("none", "frame")
-# How in-training evaluations act (eval.policy); the same names as `bin/evaluate.py --policy`.
+# How an LFA agent acts in an evaluation (eval.policy, and bin/evaluate.py --policy besides 'random').
 EVAL_POLICIES = ("greedy", "sample")
 # Fields whose default changed after workdirs were written, with the value that a saved
 # config without the field ran with (used when an older workdir is loaded).

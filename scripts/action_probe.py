@@ -11,14 +11,12 @@ a sample of the policy's Gaussian at the mean value would be above 0.
 
 import argparse
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
 from lfa_jax import envs as envs_lib
 from lfa_jax.agents import learner
-from lfa_jax.run import export
+from lfa_jax.run import evaluation, export
 
 
 def main():
@@ -33,23 +31,10 @@ def main():
     raise SystemExit(f"{args.workdir}: the agent's actions are discrete; this probe is for continuous actions")
   low, high = np.asarray(spec.action.low), np.asarray(spec.action.high)
   std = np.exp(np.asarray(params.actor["log_std"]))
-  env = envs_lib.make_env_fn(agent.config)(args.seed)
-  act = learner.make_act_fn(deterministic=True)
-  obs, _ = env.reset(seed=args.seed)
-  prev_mu = jnp.zeros((1, spec.latent_dim), jnp.float32)
-  prev_action = jnp.zeros((1, spec.action.size), jnp.float32)
-  first = np.ones(1, bool)
-  means, ret = [], 0.0
-  for t in range(args.steps):
-    out = act(params, obs[None], prev_mu, prev_action, first, jnp.float32(0.0), jax.random.PRNGKey(t))
-    mean = np.asarray(out.action)[0]
-    action = np.clip(mean, low, high)
-    means.append(mean)
-    obs, reward, term, trunc, _ = env.step(action)
-    ret += float(reward)
-    prev_mu, prev_action, first = out.mu, jnp.asarray(action[None]), np.zeros(1, bool)
-    if term or trunc:
-      break
+  means = []  # the unclipped mean action at each step of the episode (evaluation clips it for the env)
+  (ret,) = evaluation.evaluate(params, envs_lib.make_env_fn(agent.config), [args.seed],
+                               learner.make_act_fn(deterministic=True), max_steps=args.steps,
+                               on_frame=lambda k, obs, out: means.append(np.asarray(out.action)))
   means = np.array(means)
   print(f"{args.workdir}, episode seed {args.seed}: {len(means)} greedy steps, return {ret:.1f}")
   print(f"{'dim':>5} {'mean':>7} {'std':>6} {'min':>7} {'max':>7} {'policy std':>10} {'clipped>0':>9} {'P(sample>0)':>11}")

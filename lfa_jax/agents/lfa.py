@@ -203,8 +203,7 @@ class Agent:
         pretrain_step=lambda s, b: learner_lib.rep_step(s, b, None, cfg),
         representation_update=lambda s, b, p: learner_lib.rep_step(s, b, p, cfg),
         ppo_update=lambda s, r: learner_lib.ppo_step(s, r, cfg))
-    self.eval_policy = str(config.eval.get("policy", "greedy"))
-    self.act_eval = act_fn(self.eval_policy == "greedy")
+    self.act_eval = act_fn(config.eval.get("policy", "greedy") == "greedy")
     self.runs: list[SeedHost] = []
     try:
       for c in self.configs:

@@ -16,6 +16,7 @@ from typing import Optional, Sequence
 import jax.numpy as jnp
 import numpy as np
 
+from lfa_jax import config as config_lib
 from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax import envs as envs_lib
 from lfa_jax.run import evaluation
@@ -24,8 +25,8 @@ from lfa_jax.nets import networks as nets
 from lfa_jax.run.checkpoint import CheckpointError
 
 PARAMS_DIR = "params"
-# How an evaluation acts: on the policy's mode, or by sampling it.
-POLICIES = ("greedy", "sample")
+# How an evaluation acts: on the policy's mode, or by sampling it (the values of eval.policy).
+POLICIES = config_lib.EVAL_POLICIES
 
 
 def _target_params(config) -> nets.Params:
