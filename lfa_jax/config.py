@@ -387,8 +387,9 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
   * train.total_steps 1M -> 200k: the budget that fits one long background run.
   * train.pretrain_steps 50k -> 10k and train.pretrain_epochs 100 -> 20: Stage 1 is 760
-    updates (38 full batches of 256 an epoch), about 13 to 17 minutes at 1.0 to 1.3 s an update with AMX-BF16 (about 38 minutes
-    in float32 on a 2-core CPU without native bf16), instead of about 5.5 hours
+    updates (38 full batches of 256 an epoch), about 13 to 17 minutes at 1.0 to 1.3 s an
+    update with AMX-BF16 (about 38 minutes in float32 on a 2-core CPU without native bf16),
+    instead of about 5.5 hours
     (100 epochs x 195 batches). At the 3 epochs used first (117 updates) the VAE had barely
     left the mean frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300); at 15
     epochs (585 updates) Take Cover's held-out gap closed was 0.567, at 20 it is 0.655
