@@ -133,8 +133,10 @@ def default_config() -> ml_collections.ConfigDict:
   c.train.pretrain_steps = 50_000
   # Stage 1: epochs over the pre-training data (M).
   c.train.pretrain_epochs = 100
-  # Batch size of pre-training and representation updates.
+  # Batch size of the representation updates (and of pre-training, unless pretrain_batch is set).
   c.train.rep_batch = 256
+  # Batch size of Stage 1's pre-training steps; 0: the same as rep_batch.
+  c.train.pretrain_batch = 0
   # Environment steps between representation updates.
   c.train.rep_every = 100
   # Rollout samples fed to the policy term of each representation update.
@@ -210,6 +212,11 @@ def default_config() -> ml_collections.ConfigDict:
   return c
 
 
+def pretrain_batch(config) -> int:
+  """Stage 1's batch size: train.pretrain_batch, or train.rep_batch where it is 0 or absent (older configs)."""
+  return int(config.train.get("pretrain_batch", 0) or config.train.rep_batch)
+
+
 def _is_group(value: Any) -> bool:
   # ConfigDict is not a collections.abc.Mapping, so test for it by name too.
   return isinstance(value, (Mapping, ml_collections.ConfigDict))
@@ -258,6 +265,7 @@ NUMERIC_RANGES = (
     ("train.pretrain_steps", "int", 0, None, ""),
     ("train.pretrain_epochs", "int", 0, None, ""),
     ("train.rep_batch", "int", 1, None, ""),
+    ("train.pretrain_batch", "int", 0, None, "0: train.rep_batch"),
     ("train.rep_every", "int", 1, None, "env steps between representation updates"),
     ("train.policy_batch", "int", 1, None, ""),
     ("train.num_envs", "int", 1, None, ""),

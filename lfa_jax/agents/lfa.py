@@ -4,7 +4,7 @@ Stages (`lfa_jax.run.loop`):
 
 collect   `train.pretrain_steps` steps of a uniform random policy into each seed's replay.
 pretrain  `train.pretrain_epochs` epochs of `pretrain_step` (L_VAE + L_pred, batch
-          `train.rep_batch`) over all valid pairs; resumable at any batch (the epoch's
+          `train.pretrain_batch`, which defaults to `train.rep_batch`) over all valid pairs; resumable at any batch (the epoch's
           order is drawn from a Generator state kept in the checkpoint).
 joint     until `train.total_steps` (Stage 1's steps included): a rollout of
           `num_envs x rollout_len` steps per seed, added to the replay; `ppo_update` on
@@ -15,8 +15,8 @@ joint     until `train.total_steps` (Stage 1's steps included): a rollout of
 Variant fixedrep skips the representation updates (the VAE and predictor stay as
 pre-trained); nodp has no predictor. Variant rnn_pred trains its LSTM predictor on
 replay sequences of `train.bptt` transitions instead of pairs: each update (and each
-pre-training batch) takes rep_batch // bptt sequences, so it covers about rep_batch
-transitions like the pair updates, and the LSTM carry starts from zero at each
+pre-training batch) takes batch // bptt sequences, so it covers about as many
+transitions as the pair updates, and the LSTM carry starts from zero at each
 sequence's start (truncated BPTT without stored states). The actor threads the carry
 across whole episodes.
 
@@ -37,6 +37,7 @@ import jax
 import numpy as np
 
 from lfa_jax.agents import actor as actor_lib
+from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
 from lfa_jax.run import evaluation
 from lfa_jax.analysis import health as health_lib
@@ -75,6 +76,11 @@ def check_schedule(config) -> None:
     raise ValueError(f"train.num_envs * train.rollout_len = {size} must be divisible by train.minibatch={t.minibatch}")
   if t.policy_batch > size:
     raise ValueError(f"train.policy_batch={t.policy_batch} exceeds the rollout size {size}")
+  batch = config_lib.pretrain_batch(config)
+  if t.pretrain_epochs and t.pretrain_steps and config.variant != "rnn_pred" and batch > t.pretrain_steps - t.num_envs:
+    raise ValueError(f"Stage 1's batch ({batch} pairs, train.pretrain_batch or train.rep_batch) exceeds the "
+                     f"{t.pretrain_steps - t.num_envs} pairs that train.pretrain_steps={t.pretrain_steps} "
+                     f"can hold: no pre-training update would run; lower it or raise train.pretrain_steps")
   if config.variant == "rnn_pred":
     if t.bptt < 1:
       raise ValueError(f"train.bptt must be >= 1, got {t.bptt}")
@@ -114,9 +120,10 @@ def policy_x(spec: nets.NetSpec, mu: np.ndarray, zhat: np.ndarray) -> np.ndarray
   return np.concatenate([mu, zhat], axis=-1) if spec.use_predictor else mu
 
 
-def num_sequences(config) -> int:
-  """rnn_pred: sequences per representation batch, rep_batch // bptt (at least one)."""
-  return max(1, int(config.train.rep_batch) // int(config.train.bptt))
+def num_sequences(config, batch: Optional[int] = None) -> int:
+  """rnn_pred: sequences per batch of `batch` transitions (train.rep_batch by default), batch // bptt, at least one."""
+  batch = int(config.train.rep_batch) if batch is None else int(batch)
+  return max(1, batch // int(config.train.bptt))
 
 
 @functools.lru_cache(maxsize=None)
@@ -167,11 +174,12 @@ class SeedHost:
   def epoch_batches(self):
     """The pre-training batches of one epoch over the replay (pairs, or sequences for rnn_pred)."""
     t = self.config.train
+    batch = config_lib.pretrain_batch(self.config)
     if self.recurrent:
-      for seqs in self.replay.iterate_sequence_epoch(self.rng, num_sequences(self.config), t.bptt):
+      for seqs in self.replay.iterate_sequence_epoch(self.rng, num_sequences(self.config, batch), t.bptt):
         yield losses.SeqRepBatch(*seqs)
     else:
-      for pairs in self.replay.iterate_epoch(self.rng, t.rep_batch):
+      for pairs in self.replay.iterate_epoch(self.rng, batch):
         yield rep_batch(pairs)
 
   def health_metrics(self, step: int, params: nets.Params) -> dict:

@@ -23,6 +23,7 @@ from typing import Optional, Sequence
 import jax
 import numpy as np
 
+from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
 from lfa_jax.analysis import health
 from lfa_jax.nets import networks as nets
@@ -144,7 +145,7 @@ def pretrain_on_frames(config, frames: health.HeldOut, updates: int, seed: int =
   """Stage 1 from scratch on `frames`: yields (update, state, metrics, batch) after each pre-training update.
 
   A fresh train state for `config` takes `updates` `pretrain_step`s, each on
-  `train.rep_batch` within-episode pairs drawn without replacement by a Generator seeded
+  `train.pretrain_batch` (by default `train.rep_batch`) within-episode pairs drawn without replacement by a Generator seeded
   with `seed`. The state is donated to the next step: use it before asking for the next.
   """
   from lfa_jax.agents import learner as learner_lib
@@ -153,8 +154,9 @@ def pretrain_on_frames(config, frames: health.HeldOut, updates: int, seed: int =
   step = learner_lib.Learner(config).pretrain_step
   pairs = np.nonzero(frames.successor)[0]
   rng = np.random.default_rng(seed)
+  batch_size = config_lib.pretrain_batch(config)
   for u in range(1, int(updates) + 1):
-    idx = rng.choice(pairs, int(config.train.rep_batch), replace=False)
+    idx = rng.choice(pairs, batch_size, replace=False)
     batch = losses.RepBatch(frames.obs[idx], frames.actions[idx], frames.obs[idx + 1], np.ones(len(idx), np.float32))
     state, metrics = step(state, batch)
     yield u, state, metrics, batch

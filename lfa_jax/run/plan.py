@@ -1,14 +1,14 @@
 """Run-length planner: measures a config's learner and actor calls here, then sums them over its schedule.
 
 `measure(config)` times, on this machine and at the config's sizes: one `pretrain_step`
-(train.rep_batch pairs), one `representation_update` (rep_batch pairs + train.policy_batch
+(train.pretrain_batch pairs, by default rep_batch), one `representation_update` (rep_batch pairs + train.policy_batch
 rollout samples), one `ppo_update` on a num_envs x rollout_len rollout, one acting call at
 num_envs (and at eval.episodes), and, with the config's envs, a random-policy chunk and a
 policy rollout through the real `Actor`. `estimate(config, timings)` turns them into the
 expected wall-clock of the training loop's schedule:
 
   Stage 1  collection: pretrain_steps random steps;
-           pre-training: pretrain_epochs x (pairs // rep_batch) pretrain steps.
+           pre-training: pretrain_epochs x (pairs // pretrain_batch) pretrain steps.
   Stage 2  rollouts: ceil((total_steps - pretrain_steps) / rollout size), each collected
            (env steps and acting, as the Actor overlaps them) then one ppo_update;
            representation updates: one every rep_every env steps (none for fixedrep);
@@ -34,6 +34,7 @@ from typing import Optional
 import jax
 import numpy as np
 
+from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
 from lfa_jax import hardware
 from lfa_jax.agents import learner as learner_lib
@@ -104,6 +105,8 @@ def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
   B, P, D = int(t.rep_batch), int(t.policy_batch), spec.latent_dim
   frames = lambda n: rng.integers(0, 256, (n, *obs_shape), dtype=np.uint8)
   rep = losses.RepBatch(frames(B), _actions(rng, aspec, (B,)), frames(B), np.ones(B, np.float32))
+  B1 = config_lib.pretrain_batch(config)
+  pre = rep if B1 == B else losses.RepBatch(frames(B1), _actions(rng, aspec, (B1,)), frames(B1), np.ones(B1, np.float32))
   pol = losses.PolicyObsBatch(frames(P), rng.normal(size=(P, D)).astype(np.float32), _actions(rng, aspec, (P,)),
                               np.full(P, -0.69, np.float32), rng.normal(size=P).astype(np.float32),
                               rng.normal(size=P).astype(np.float32))
@@ -112,8 +115,8 @@ def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
     box["s"], m, *_ = step(box["s"], *args)
     jax.block_until_ready(m)
 
-  pretrain_s = _median_s(functools.partial(run, learner.pretrain_step, rep), repeats)
-  log(f"  pretrain_step, batch {B}: {1000 * pretrain_s:.1f} ms")
+  pretrain_s = _median_s(functools.partial(run, learner.pretrain_step, pre), repeats)
+  log(f"  pretrain_step, batch {B1}: {1000 * pretrain_s:.1f} ms")
   rep_s = _median_s(functools.partial(run, learner.representation_update, rep, pol), repeats)
   log(f"  representation_update, batch {B} + policy batch {P}: {1000 * rep_s:.1f} ms")
   T, N = int(t.rollout_len), int(t.num_envs)
@@ -251,7 +254,7 @@ def estimate(config, timings: Timings, eval_len: Optional[float] = None) -> dict
   t = config.train
   size = int(t.num_envs * t.rollout_len)
   pairs = max(0, min(int(t.pretrain_steps), int(t.replay_capacity)) - int(t.num_envs))
-  batches = pairs // int(t.rep_batch)
+  batches = pairs // config_lib.pretrain_batch(config)
   out = {"pretrain_batches_per_epoch": batches}
   if timings.random_chunk_s is not None:
     out["collect_s"] = t.pretrain_steps / size * timings.random_chunk_s
@@ -326,7 +329,7 @@ def report(config, timings: Timings, est: dict) -> str:
   if algo == "lfa":
     lines += [
         f"Stage 1 ({t.pretrain_steps:,} random steps, {t.pretrain_epochs} epochs x "
-        f"{est['pretrain_batches_per_epoch']} batches of {t.rep_batch})",
+        f"{est['pretrain_batches_per_epoch']} batches of {config_lib.pretrain_batch(config)})",
         row("collection", est["collect_s"], "" if timings.random_chunk_s is not None else timings.env_note),
         row("pre-training", est["pretrain_s"], f"{timings.pretrain_ms:.0f} ms a step"),
         row("Stage 1 total", est["stage1_s"]),

@@ -11,10 +11,12 @@ import time
 from pathlib import Path
 
 import jax
+import ml_collections
 import numpy as np
 import pytest
 
 from lfa_jax import agents, hardware
+from lfa_jax import config as config_lib
 from lfa_jax.agents import lfa as lfa_agent
 from lfa_jax.envs import toy
 from lfa_jax.presets import load_config_file
@@ -320,6 +322,46 @@ def test_stage1_resumes_mid_epoch_from_its_checkpoints_exactly(tmp_path):
   strip = lambda rs: [{k: v for k, v in r.items() if not (k.endswith("_s") or k.startswith("time/"))} for r in rs]
   assert strip(layout.read_metrics(tmp_path / "run")) == strip(layout.read_metrics(tmp_path / "ref"))
   assert [r["pretrain/epoch"] for r in layout.read_metrics(tmp_path / "run") if "pretrain/epoch" in r] == [1, 2]
+
+
+def test_stage1_steps_on_pretrain_batch_pairs_and_stage2_on_rep_batch(tmp_path):
+  """train.pretrain_batch sets the batch of Stage 1's updates only; each epoch is every full batch of it."""
+  c = _tiny(**{"train.pretrain_batch": 24, "train.pretrain_epochs": 2})
+  assert c.train.rep_batch == 64
+  t = _loop(c, tmp_path / "run")
+  rows = {"pretrain_step": [], "representation_update": []}
+  for name in rows:
+    step = getattr(t.agent.steps, name)
+
+    def recording(states, batch, *args, _step=step, _rows=rows[name], active=None):
+      _rows.append(batch.obs.shape[1])  # batch.obs: [seeds, batch, H, W, C]
+      return _step(states, batch, *args, active=active)
+    setattr(t.agent.steps, name, recording)
+  try:
+    _run_stages(t, STAGE1)
+    pairs = t.agent.runs[0].replay.num_valid_pairs
+    assert rows["pretrain_step"] == [24] * (2 * (pairs // 24))
+    assert t.agent.host["pretrain_updates"] == 2 * (pairs // 24)
+    _run_stages(t, (lfa_agent.STAGE_JOINT,))
+    assert rows["representation_update"] and set(rows["representation_update"]) == {64}
+  finally:
+    _close(t)
+
+
+def test_pretrain_batch_zero_or_absent_means_rep_batch():
+  c = _tiny()
+  assert c.train.pretrain_batch == 0 and config_lib.pretrain_batch(c) == c.train.rep_batch == 64
+  c.train.pretrain_batch = 24
+  assert config_lib.pretrain_batch(c) == 24
+  old = c.to_dict()
+  del old["train"]["pretrain_batch"]  # a config.json written before the field existed
+  assert config_lib.pretrain_batch(ml_collections.ConfigDict(old)) == 64
+
+
+def test_a_stage1_batch_larger_than_its_data_is_refused_before_anything_runs(tmp_path):
+  with pytest.raises(ValueError, match=r"Stage 1's batch \(2000 pairs.*exceeds the 1016 pairs"):
+    loop.train(_tiny(**{"train.pretrain_batch": 2000}), str(tmp_path / "run"), progress=False)
+  assert not (tmp_path / "run" / "checkpoints").exists()
 
 
 def _dirs_named(root, name) -> list:
@@ -716,6 +758,7 @@ def _fresh_state(wd):
 @pytest.mark.parametrize("field, value, message", [
     ("eval.every", 0, r"eval.every must be an integer >= 1"),
     ("train.rep_every", 0, r"train.rep_every must be an integer >= 1"),
+    ("train.pretrain_batch", -1, r"train.pretrain_batch must be an integer >= 0"),
     ("train.total_steps", 512, r"train.total_steps \(512\) must be > train.pretrain_steps \(1024\)"),
     ("train.total_steps", 1024, r"train.total_steps \(1024\) must be > train.pretrain_steps"),
     ("train.num_envs", 0, r"train.num_envs must be an integer >= 1"),

@@ -97,3 +97,13 @@ def test_env_measurement_is_skipped_or_noted_never_fatal():
   noted = plan._with_envs(plan.Timings(1.0, 1.0, 1.0, 1.0, 1.0), True, lines.append, no_simulator)
   assert noted.env_note == "envs not measured (ImportError: vizdoom is not installed)"
   assert noted.random_chunk_s is None and lines == ["  " + noted.env_note]
+
+
+def test_a_stage1_batch_of_its_own_changes_stage1_only():
+  base = plan.estimate(_cpu_config(), TIMINGS)
+  est = plan.estimate(_cpu_config("train.pretrain_batch=128"), TIMINGS)
+  assert est["pretrain_batches_per_epoch"] == 9_992 // 128 == 78
+  assert est["pretrain_s"] == pytest.approx(20 * 78 * 0.1)
+  assert est["stage2_s"] == pytest.approx(base["stage2_s"])
+  assert plan.estimate(_cpu_config("train.pretrain_batch=256"), TIMINGS) == base
+  assert "78 batches of 128" in plan.report(_cpu_config("train.pretrain_batch=128"), TIMINGS, est)
