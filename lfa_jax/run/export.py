@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 from typing import Optional, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 

@@ -162,6 +162,17 @@ def _error_line(done) -> str:
   return lines[0]
 
 
+def test_evaluation_writes_a_video_of_frame_reconstruction_and_prediction(finished_run, tmp_path):
+  import imageio.v2 as imageio
+  from lfa_jax.run import evaluate
+  path = tmp_path / "episode.mp4"
+  summary = evaluate.evaluate_workdir(str(finished_run), episodes=1, video=str(path))
+  frames = imageio.mimread(path)
+  h, w = np.asarray(frames[0]).shape[:2]
+  assert len(frames) >= 2 and w == 3 * h, (len(frames), h, w)  # three square panels side by side
+  assert np.isfinite(summary["returns"]).all()
+
+
 def test_a_garbled_latest_checkpoint_is_refused_by_evaluation_and_skipped_by_a_resume(finished_run, tmp_path, caplog):
   wd = _copy(finished_run, tmp_path)
   steps, latest, best = _steps(wd)
