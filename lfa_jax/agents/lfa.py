@@ -4,8 +4,9 @@ Stages (`lfa_jax.run.loop`):
 
 collect   `train.pretrain_steps` steps of a uniform random policy into each seed's replay.
 pretrain  `train.pretrain_epochs` epochs of `pretrain_step` (L_VAE + L_pred, batch
-          `train.pretrain_batch`, which defaults to `train.rep_batch`) over all valid pairs; resumable at any batch (the epoch's
-          order is drawn from a Generator state kept in the checkpoint).
+          `train.pretrain_batch`, by default `train.rep_batch`) over all valid pairs;
+          resumable at any batch (the epoch's order is drawn from a Generator state kept
+          in the checkpoint).
 joint     until `train.total_steps` (Stage 1's steps included): a rollout of
           `num_envs x rollout_len` steps per seed, added to the replay; `ppo_update` on
           the latents stored at acting time; then one `representation_update` for every

@@ -145,8 +145,9 @@ def pretrain_on_frames(config, frames: health.HeldOut, updates: int, seed: int =
   """Stage 1 from scratch on `frames`: yields (update, state, metrics, batch) after each pre-training update.
 
   A fresh train state for `config` takes `updates` `pretrain_step`s, each on
-  `train.pretrain_batch` (by default `train.rep_batch`) within-episode pairs drawn without replacement by a Generator seeded
-  with `seed`. The state is donated to the next step: use it before asking for the next.
+  `train.pretrain_batch` (by default `train.rep_batch`) within-episode pairs drawn without
+  replacement by a Generator seeded with `seed`. The state is donated to the next step: use
+  it before asking for the next.
   """
   from lfa_jax.agents import learner as learner_lib
   from lfa_jax.agents import lfa

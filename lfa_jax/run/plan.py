@@ -105,8 +105,9 @@ def measure(config, repeats: int = 2, envs: bool = True, log=print) -> Timings:
   B, P, D = int(t.rep_batch), int(t.policy_batch), spec.latent_dim
   frames = lambda n: rng.integers(0, 256, (n, *obs_shape), dtype=np.uint8)
   rep = losses.RepBatch(frames(B), _actions(rng, aspec, (B,)), frames(B), np.ones(B, np.float32))
-  B1 = config_lib.pretrain_batch(config)
-  pre = rep if B1 == B else losses.RepBatch(frames(B1), _actions(rng, aspec, (B1,)), frames(B1), np.ones(B1, np.float32))
+  B1 = config_lib.pretrain_batch(config)  # Stage 1's batch
+  pre = rep if B1 == B else losses.RepBatch(frames(B1), _actions(rng, aspec, (B1,)), frames(B1),
+                                            np.ones(B1, np.float32))
   pol = losses.PolicyObsBatch(frames(P), rng.normal(size=(P, D)).astype(np.float32), _actions(rng, aspec, (P,)),
                               np.full(P, -0.69, np.float32), rng.normal(size=P).astype(np.float32),
                               rng.normal(size=P).astype(np.float32))
