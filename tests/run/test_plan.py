@@ -110,3 +110,12 @@ def test_a_stage1_batch_of_its_own_changes_stage1_only():
   assert same["stage2_s"] == pytest.approx(est["stage2_s"])
   assert plan.estimate(_cpu_config("train.pretrain_batch=256"), TIMINGS) == same
   assert "78 batches of 128" in plan.report(c, TIMINGS, est)
+
+
+def test_measure_times_the_pretrain_step_at_stage1s_own_batch():
+  c = plan.apply_overrides(presets.load_config_file("smoke"), ["train.pretrain_batch=16"])
+  lines = []
+  t = plan.measure(c, repeats=1, envs=False, log=lines.append)
+  assert t.pretrain_ms > 0 and t.rep_ms > 0
+  assert any(line.strip().startswith("pretrain_step, batch 16:") for line in lines), lines
+  assert any(line.strip().startswith("representation_update, batch 64 ") for line in lines), lines
