@@ -1,8 +1,8 @@
 """Run-length planner: measures a config's learner and actor calls here, then sums them over its schedule.
 
 `measure(config)` times, on this machine and at the config's sizes: one `pretrain_step`
-(train.pretrain_batch pairs, by default rep_batch), one `representation_update` (rep_batch pairs + train.policy_batch
-rollout samples), one `ppo_update` on a num_envs x rollout_len rollout, one acting call at
+(train.pretrain_batch pairs, by default rep_batch), one `representation_update` (rep_batch
+pairs + train.policy_batch rollout samples), one `ppo_update` on a num_envs x rollout_len rollout, one acting call at
 num_envs (and at eval.episodes), and, with the config's envs, a random-policy chunk and a
 policy rollout through the real `Actor`. `estimate(config, timings)` turns them into the
 expected wall-clock of the training loop's schedule:
