@@ -217,6 +217,16 @@ def pretrain_batch(config) -> int:
   return int(config.train.get("pretrain_batch", 0) or config.train.rep_batch)
 
 
+def pretrain_pairs(config) -> int:
+  """The most (s_t, a_t, s_t+1) pairs Stage 1's replay holds after its random steps.
+
+  The replay keeps min(train.pretrain_steps, train.replay_capacity) steps, and each of the
+  train.num_envs streams loses one pair at its last step (episode ends lose a few more).
+  """
+  t = config.train
+  return max(0, min(int(t.pretrain_steps), int(t.replay_capacity)) - int(t.num_envs))
+
+
 def _is_group(value: Any) -> bool:
   # ConfigDict is not a collections.abc.Mapping, so test for it by name too.
   return isinstance(value, (Mapping, ml_collections.ConfigDict))

@@ -77,11 +77,12 @@ def check_schedule(config) -> None:
     raise ValueError(f"train.num_envs * train.rollout_len = {size} must be divisible by train.minibatch={t.minibatch}")
   if t.policy_batch > size:
     raise ValueError(f"train.policy_batch={t.policy_batch} exceeds the rollout size {size}")
-  batch = config_lib.pretrain_batch(config)
-  if t.pretrain_epochs and t.pretrain_steps and config.variant != "rnn_pred" and batch > t.pretrain_steps - t.num_envs:
+  batch, pairs = config_lib.pretrain_batch(config), config_lib.pretrain_pairs(config)
+  if t.pretrain_epochs and t.pretrain_steps and config.variant != "rnn_pred" and batch > pairs:
     raise ValueError(f"Stage 1's batch ({batch} pairs, train.pretrain_batch or train.rep_batch) exceeds the "
-                     f"{t.pretrain_steps - t.num_envs} pairs that train.pretrain_steps={t.pretrain_steps} "
-                     f"can hold: no pre-training update would run; lower it or raise train.pretrain_steps")
+                     f"{pairs} pairs that train.pretrain_steps={t.pretrain_steps} and "
+                     f"train.replay_capacity={t.replay_capacity} can hold: no pre-training update would run; "
+                     f"lower the batch or raise train.pretrain_steps (and train.replay_capacity)")
   if config.variant == "rnn_pred":
     if t.bptt < 1:
       raise ValueError(f"train.bptt must be >= 1, got {t.bptt}")

@@ -254,9 +254,9 @@ def estimate(config, timings: Timings, eval_len: Optional[float] = None) -> dict
   """Expected seconds of each part of the schedule (see the module docstring); pure arithmetic."""
   t = config.train
   size = int(t.num_envs * t.rollout_len)
-  pairs = max(0, min(int(t.pretrain_steps), int(t.replay_capacity)) - int(t.num_envs))
-  batches = pairs // config_lib.pretrain_batch(config)
-  out = {"pretrain_batches_per_epoch": batches}
+  batch = config_lib.pretrain_batch(config)
+  batches = config_lib.pretrain_pairs(config) // batch
+  out = {"pretrain_batch": batch, "pretrain_batches_per_epoch": batches}
   if timings.random_chunk_s is not None:
     out["collect_s"] = t.pretrain_steps / size * timings.random_chunk_s
   else:
@@ -330,7 +330,7 @@ def report(config, timings: Timings, est: dict) -> str:
   if algo == "lfa":
     lines += [
         f"Stage 1 ({t.pretrain_steps:,} random steps, {t.pretrain_epochs} epochs x "
-        f"{est['pretrain_batches_per_epoch']} batches of {config_lib.pretrain_batch(config)})",
+        f"{est['pretrain_batches_per_epoch']} batches of {est['pretrain_batch']})",
         row("collection", est["collect_s"], "" if timings.random_chunk_s is not None else timings.env_note),
         row("pre-training", est["pretrain_s"], f"{timings.pretrain_ms:.0f} ms a step"),
         row("Stage 1 total", est["stage1_s"]),

@@ -375,6 +375,15 @@ def test_a_stage1_batch_larger_than_its_data_is_refused_before_anything_runs(tmp
   assert not (tmp_path / "run" / "checkpoints").exists()
 
 
+def test_a_replay_smaller_than_stage1s_batch_is_refused_before_anything_runs(tmp_path):
+  """The replay keeps only train.replay_capacity of Stage 1's steps, so its capacity bounds the batch too."""
+  c = _tiny(**{"train.pretrain_batch": 200, "train.replay_capacity": 160})
+  assert config_lib.pretrain_pairs(c) == 160 - c.train.num_envs
+  with pytest.raises(ValueError, match=rf"exceeds the {160 - c.train.num_envs} pairs.*replay_capacity=160"):
+    loop.train(c, str(tmp_path / "run"), progress=False)
+  assert not (tmp_path / "run" / "checkpoints").exists()
+
+
 def _dirs_named(root, name) -> list:
   return [p for p in Path(root).rglob(name) if p.is_dir()]
 
