@@ -404,16 +404,16 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   (100 epochs over the random data) would take many hours.
 
   * train.total_steps 1M -> 200k: the budget that fits one long background run.
-  * train.pretrain_steps 50k -> 10k, train.pretrain_epochs 100 -> 10 and
-    train.pretrain_batch 128 (Stage 2's train.rep_batch stays 256): Stage 1 is 770 updates
-    (77 full batches of 128 an epoch), instead of about 5.5 hours (100 epochs x 195 batches
-    of 256). At the 3 epochs used first (117 updates) the VAE had barely left the mean frame
-    (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300); the gap closed grows with
-    the number of updates more than with the pairs seen, and an update's cost on a CPU is
-    proportional to its batch. So 770 updates at 128 close as much of Take Cover's gap as
-    760 at 256 (0.626 against 0.571 on seed 0 in the training loop) in half the time: 1,146 s
-    of pre-training in float32 on a 2-core EPYC without native bf16, where 20 epochs at 256
-    took about 2,100 s.
+  * train.pretrain_steps 50k -> 10k and train.pretrain_epochs 100 -> 20: Stage 1 is 760 to
+    780 updates (38 or 39 full batches of 256 an epoch; episode ends remove a few pairs),
+    about 13 to 17 minutes at 1.0 to 1.3 s an update with AMX-BF16 (about 35 minutes in
+    float32 on a 2-core CPU without native bf16), instead of about 5.5 hours (100 epochs x
+    195 batches). At the 3 epochs used first (117
+    updates) the VAE had barely left the mean frame (held-out pixel R^2 0.14 after 100
+    updates, 0.33 after 300); at 15 epochs (585 updates) Take Cover's held-out gap closed was
+    0.567, at 20 it is 0.655 (bin/rep_levers.py). train.pretrain_batch 128 halves the time
+    of Stage 1 at the same number of updates (10 epochs), but on Take Cover in the training
+    loop it closed less of the gap on 4 of 5 seeds (mean 0.498 against 0.554).
   * train.rep_every 100 -> 200: half the representation updates (1,000 over the run
     instead of 2,000), so Stage 2 fits a background run of about an hour.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
@@ -430,8 +430,7 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """
   c.train.total_steps = 200_000
   c.train.pretrain_steps = 10_000
-  c.train.pretrain_epochs = 10
-  c.train.pretrain_batch = 128
+  c.train.pretrain_epochs = 20
   c.train.rep_every = 200
   c.train.policy_batch = 128
   c.net.compute_dtype = "auto"

@@ -42,11 +42,9 @@ SPECS = {
 
 
 # Values changed on purpose since the presets replaced the files: (old file) -> {field: value now}.
-# The cpu budget's Stage 1 went from 15 epochs at batch 256 (585 updates) to 10 at batch 128 (770
-# updates): the gap closed grows with the number of updates, and an update at 128 costs half as
-# much (README: Representation health).
-CHANGED = {name: {"train.pretrain_epochs": 10, "train.pretrain_batch": 128}
-           for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")}
+# The cpu budget's Stage 1 went from 15 to 20 epochs (780 updates) when 585 left Take Cover's
+# held-out gap closed at 0.567 and 780 took it to 0.655 (README: Representation health).
+CHANGED = {name: {"train.pretrain_epochs": 20} for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")}
 
 
 def _flat(d, prefix=""):
