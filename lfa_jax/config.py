@@ -125,6 +125,9 @@ def default_config() -> ml_collections.ConfigDict:
   c.optim.max_grad_norm = 1.0
   # The predictor's step size relative to lr (its Adam updates are multiplied by this; 1: the same lr).
   c.optim.pred_lr_scale = 1.0
+  # Stage 1's step size for the representation relative to lr (its Adam updates are multiplied by this
+  # during pre-training only; Stage 2 and PPO keep lr; 1: the same lr).
+  c.optim.pretrain_lr_scale = 1.0
 
   c.train = ml_collections.ConfigDict()
   # Total environment (agent) steps, pre-training included.
@@ -271,6 +274,7 @@ NUMERIC_RANGES = (
     ("optim.weight_decay", "float", 0, None, ""),
     ("optim.max_grad_norm", "float", "(0", None, ""),
     ("optim.pred_lr_scale", "float", "(0", None, ""),
+    ("optim.pretrain_lr_scale", "float", "(0", None, ""),
     ("train.total_steps", "int", 1, None, ""),
     ("train.pretrain_steps", "int", 0, None, ""),
     ("train.pretrain_epochs", "int", 0, None, ""),

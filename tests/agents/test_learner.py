@@ -407,3 +407,52 @@ def test_pred_lr_scale_multiplies_only_the_predictors_step(small_params, batches
   chex.assert_trees_all_close(moved[3.0]["predictor"],
                               jax.tree_util.tree_map(lambda d: 3.0 * d, moved[1.0]["predictor"]), atol=1e-7, rtol=1e-5)
   assert max(float(np.max(np.abs(d))) for d in jax.tree_util.tree_leaves(moved[1.0]["predictor"])) > 1e-6
+
+
+def test_pretrain_lr_scale_multiplies_stage1s_step_and_leaves_stage2s(small_params, batches, host_copy):
+  """From the same state, Stage 1's step moves every representation parameter `scale` times as far as
+  with scale 1; Stage 2's joint update moves them exactly as with scale 1; the optimizer state has one
+  structure for both stages."""
+  spec = nets.ActionSpec("discrete", 3)
+  batch, policy = batches.rep(spec), batches.policy(spec)
+  before = host_copy(small_params["discrete"])
+  moved = {}
+  for scale in (1.0, 2.0):
+    cfg = small_config(q_head=True)
+    cfg.optim.pretrain_lr_scale = scale
+    learner = learner_lib.Learner(cfg)
+    for stage in ("pretrain", "joint"):
+      params = jax.tree_util.tree_map(jnp.asarray, host_copy(before))
+      state = learner_lib.init_state(jax.random.PRNGKey(1), params, cfg)
+      treedef = jax.tree_util.tree_structure(state.rep_opt_state)
+      if stage == "pretrain":
+        state, metrics = learner.pretrain_step(state, batch)
+      else:
+        state, metrics = learner.representation_update(state, batch, policy)
+      assert int(metrics["nonfinite"]) == 0
+      assert jax.tree_util.tree_structure(state.rep_opt_state) == treedef
+      moved[scale, stage] = {name: jax.tree_util.tree_map(lambda a, b: np.asarray(a) - b, getattr(state.params, name),
+                                                          getattr(before, name)) for name in REP}
+  chex.assert_trees_all_close(moved[2.0, "pretrain"], jax.tree_util.tree_map(lambda d: 2.0 * d, moved[1.0, "pretrain"]),
+                              atol=1e-7, rtol=1e-5)
+  chex.assert_trees_all_close(moved[2.0, "joint"], moved[1.0, "joint"], atol=1e-7, rtol=1e-5)
+  for stage in ("pretrain", "joint"):
+    assert max(float(np.max(np.abs(d))) for d in jax.tree_util.tree_leaves(moved[1.0, stage])) > 1e-6
+
+
+def test_pretrain_lr_scale_equals_a_larger_lr_in_stage1(small_params, batches, host_copy):
+  """Two Stage 1 steps at lr with pretrain_lr_scale 2 land where two steps at lr 2 * lr do (AdamW with
+  weight decay included): the option is exactly a Stage-1-only step size."""
+  spec = nets.ActionSpec("discrete", 3)
+  batch = batches.rep(spec)
+  before = host_copy(small_params["discrete"])
+  got = {}
+  for name, lr, scale in (("scaled", 3e-4, 2.0), ("lr", 6e-4, 1.0)):
+    cfg = small_config(q_head=True)
+    cfg.optim.lr, cfg.optim.pretrain_lr_scale, cfg.optim.weight_decay = lr, scale, 0.1
+    learner = learner_lib.Learner(cfg)
+    state = learner_lib.init_state(jax.random.PRNGKey(1), jax.tree_util.tree_map(jnp.asarray, host_copy(before)), cfg)
+    for _ in range(2):
+      state, _ = learner.pretrain_step(state, batch)
+    got[name] = host_copy({n: getattr(state.params, n) for n in REP})
+  chex.assert_trees_all_close(got["scaled"], got["lr"], atol=1e-6, rtol=1e-5)
