@@ -417,7 +417,9 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     updates, 0.33 after 300); at 15 epochs (585 updates) Take Cover's held-out gap closed was
     0.567, at 20 it is 0.655 (bin/rep_levers.py). train.pretrain_batch 128 halves the time
     of Stage 1 at the same number of updates (10 epochs), but on Take Cover in the training
-    loop it closed less of the gap on 4 of 5 seeds (mean 0.498 against 0.554).
+    loop it closed less of the gap on 4 of 5 seeds (mean 0.498 against 0.554); with
+    optim.pretrain_lr_scale 2 as well it closed as much as 256 (0.513 against 0.531 on four
+    seeds) with a worse predictor (0.665 against 0.612 of copying), so it stays an option.
   * train.rep_every 100 -> 200: half the representation updates (1,000 over the run
     instead of 2,000), so Stage 2 fits a background run of about an hour.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
