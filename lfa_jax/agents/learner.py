@@ -89,20 +89,12 @@ def scale_component(name: str, scale: float) -> optax.GradientTransformation:
   return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
-def scale_all(scale: float) -> optax.GradientTransformation:
-  """Multiplies every update by `scale`. Stateless (EmptyState), so chains that differ only in
-  `scale` have optimizer states of one structure and can take turns on the same state."""
-  def update(updates, state, params=None):
-    del params
-    return jax.tree_util.tree_map(lambda u: u * scale, updates), state
-  return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
-
-
 def make_rep_optimizer(optim_cfg: Mapping[str, Any], stage1: bool = False) -> optax.GradientTransformation:
   """The representation group's optimizer: `make_optimizer`, then the predictor's updates times
   `optim.pred_lr_scale`, then, where `optim.pretrain_lr_scale` is not 1, every update times it in
-  Stage 1 (`stage1`) and times 1 in Stage 2. Both stages share one optimizer state: Adam's update
-  is proportional to its step size, so scaling the update is Adam at `pretrain_lr_scale * lr`.
+  Stage 1 (`stage1`) and times 1 in Stage 2. Both stages share one optimizer state (`optax.scale`
+  keeps none, so the two chains' states have one structure): Adam's update is proportional to its
+  step size, so scaling the update is Adam at `pretrain_lr_scale * lr`.
   With both scales 1 this is `make_optimizer` itself, so checkpoints match."""
   scale = float(optim_cfg.get("pred_lr_scale", 1.0))
   stage1_scale = float(optim_cfg.get("pretrain_lr_scale", 1.0))
@@ -110,7 +102,7 @@ def make_rep_optimizer(optim_cfg: Mapping[str, Any], stage1: bool = False) -> op
   if scale != 1.0:
     parts.append(scale_component("predictor", scale))
   if stage1_scale != 1.0:
-    parts.append(scale_all(stage1_scale if stage1 else 1.0))
+    parts.append(optax.scale(stage1_scale if stage1 else 1.0))
   return parts[0] if len(parts) == 1 else optax.chain(*parts)
 
 
