@@ -413,8 +413,9 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     about 13 to 17 minutes at 1.0 to 1.3 s an update with AMX-BF16 (about 35 minutes in
     float32 on a 2-core CPU without native bf16), instead of about 5.5 hours (100 epochs x
     195 batches). At the 3 epochs used first (117 updates) the VAE had barely left the mean
-    frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300); at 15 epochs (585 updates) Take Cover's held-out gap closed was
-    0.567, at 20 it is 0.655 (bin/rep_levers.py). train.pretrain_batch 128 halves the time
+    frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300); at 15 epochs (585
+    updates) Take Cover's held-out gap closed was 0.567, at 20 it is 0.655
+    (bin/rep_levers.py). train.pretrain_batch 128 halves the time
     of Stage 1 at the same number of updates (10 epochs), but on Take Cover in the training
     loop it closed less of the gap on 4 of 5 seeds (mean 0.498 against 0.554); with
     optim.pretrain_lr_scale 2 as well it closed as much as 256 (0.513 against 0.531 on four
