@@ -128,6 +128,10 @@ def default_config() -> ml_collections.ConfigDict:
   # Stage 1's step size for the representation relative to lr (its Adam updates are multiplied by this
   # during pre-training only; Stage 2 and PPO keep lr; 1: the same lr).
   c.optim.pretrain_lr_scale = 1.0
+  # Anneal the step size of the RL stage linearly to 0 (CleanRL's anneal_lr): PPO update k of N runs at
+  # lr x (1 - k / N), and Stage 2's representation updates take their rollout's value; Stage 1 keeps its
+  # own. PPO agents only (lfa, ppo_stack). False: a constant lr, the paper's.
+  c.optim.anneal_lr = False
 
   c.train = ml_collections.ConfigDict()
   # Total environment (agent) steps, pre-training included.
@@ -397,6 +401,9 @@ def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
   if eval_policy != "greedy" and algo != "lfa":
     raise ValueError(f"eval.policy {eval_policy!r} is for algo 'lfa'; the baselines ({algo!r} here) evaluate their "
                      f"greedy policy: leave eval.policy at 'greedy'")
+  if config.get("optim", {}).get("anneal_lr", False) and algo == "sac_stack":
+    raise ValueError("optim.anneal_lr anneals PPO's step size over its updates (algo 'lfa' or 'ppo_stack'); "
+                     "sac_stack has no PPO updates: leave optim.anneal_lr False")
   return config
 
 

@@ -71,11 +71,34 @@ class Rollout(NamedTuple):
   mask: Any = None
 
 
-def make_optimizer(optim_cfg: Mapping[str, Any]) -> optax.GradientTransformation:
+def make_optimizer(optim_cfg: Mapping[str, Any], lr_frac=1.0) -> optax.GradientTransformation:
+  """Clipping, then AdamW at `lr_frac * optim.lr`. `lr_frac` may be a traced scalar (`lr_fraction`):
+  the step size is then a value, not a schedule, so the optimiser state has the same structure
+  with or without annealing, and checkpoints of either restore into the other."""
   return optax.chain(
       optax.clip_by_global_norm(optim_cfg["max_grad_norm"]),
-      optax.adamw(optim_cfg["lr"], b1=optim_cfg["b1"], b2=optim_cfg["b2"], weight_decay=optim_cfg["weight_decay"]),
+      optax.adamw(optim_cfg["lr"] * lr_frac, b1=optim_cfg["b1"], b2=optim_cfg["b2"],
+                  weight_decay=optim_cfg["weight_decay"]),
   )
+
+
+def rl_updates(config: Mapping[str, Any]) -> int:
+  """How many PPO updates (one per rollout) the RL stage makes: Stage 2 runs from
+  train.pretrain_steps to train.total_steps in rollouts of num_envs x rollout_len steps
+  (a baseline has no Stage 1: its pretrain_steps is 0)."""
+  t = config["train"]
+  size = int(t["num_envs"]) * int(t["rollout_len"])
+  return max(1, -(-(int(t["total_steps"]) - int(t["pretrain_steps"])) // size))
+
+
+def lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array:
+  """The step-size multiplier of the RL update that follows `updates_done` PPO updates:
+  1 without `optim.anneal_lr`; with it, linear from 1 at the first update to 1/N at the
+  last of the N = `rl_updates(config)` (as CleanRL's anneal_lr), float32 []."""
+  if not config["optim"].get("anneal_lr", False):
+    return jnp.ones((), jnp.float32)
+  n = rl_updates(config)
+  return jnp.clip(1.0 - jnp.asarray(updates_done, jnp.float32) / n, 1.0 / n, 1.0)
 
 
 def scale_component(name: str, scale: float) -> optax.GradientTransformation:
@@ -89,16 +112,18 @@ def scale_component(name: str, scale: float) -> optax.GradientTransformation:
   return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
-def make_rep_optimizer(optim_cfg: Mapping[str, Any], stage1: bool = False) -> optax.GradientTransformation:
+def make_rep_optimizer(optim_cfg: Mapping[str, Any], stage1: bool = False,
+                       lr_frac=1.0) -> optax.GradientTransformation:
   """The representation group's optimizer: `make_optimizer`, then the predictor's updates times
   `optim.pred_lr_scale`, then, where `optim.pretrain_lr_scale` is not 1, every update times it in
   Stage 1 (`stage1`) and times 1 in Stage 2. Both stages share one optimizer state (`optax.scale`
   keeps none, so the two chains' states have one structure): Adam's update is proportional to its
   step size, so scaling the update is Adam at `pretrain_lr_scale * lr`.
-  With both scales 1 this is `make_optimizer` itself, so checkpoints match."""
+  With both scales 1 this is `make_optimizer` itself, so checkpoints match. `lr_frac` multiplies
+  the step size as in `make_optimizer` (Stage 2's annealing; Stage 1 passes 1)."""
   scale = float(optim_cfg.get("pred_lr_scale", 1.0))
   stage1_scale = float(optim_cfg.get("pretrain_lr_scale", 1.0))
-  parts = [make_optimizer(optim_cfg)]
+  parts = [make_optimizer(optim_cfg, lr_frac)]
   if scale != 1.0:
     parts.append(scale_component("predictor", scale))
   if stage1_scale != 1.0:
@@ -129,8 +154,13 @@ def _rep_grads(params: nets.Params, loss_fn):
 
 
 def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) -> tuple[TrainState, dict]:
-  """One representation update (policy_batch None: Stage 1's L_VAE + L_pred); `config` frozen."""
-  opt = make_rep_optimizer(config["optim"], stage1=policy_batch is None)
+  """One representation update (policy_batch None: Stage 1's L_VAE + L_pred); `config` frozen.
+
+  In Stage 2 it follows the PPO update of its rollout, so with `optim.anneal_lr` it takes that
+  update's step-size fraction (`lr_fraction` of ppo_steps - 1); Stage 1 is never annealed."""
+  stage1 = policy_batch is None
+  frac = 1.0 if stage1 else lr_fraction(jnp.maximum(state.ppo_steps - 1, 0), config)
+  opt = make_rep_optimizer(config["optim"], stage1=stage1, lr_frac=frac)
   key, k_loss = jax.random.split(state.key)
   loss_fn = functools.partial(losses.representation_loss, batch=batch, policy_batch=policy_batch,
                               key=k_loss, loss_cfg=config["loss"])
@@ -156,11 +186,13 @@ def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, d
     return losses.ppo_loss_from_config(base.replace(**group), mb, loss_cfg)
 
   key, k_perm = jax.random.split(state.key)
-  out = rl.ppo_update(loss_fn, make_optimizer(config["optim"]), _group(base, POLICY_GROUP), state.policy_opt_state,
+  opt = make_optimizer(config["optim"], lr_fraction(state.ppo_steps, config))
+  out = rl.ppo_update(loss_fn, opt, _group(base, POLICY_GROUP), state.policy_opt_state,
                       k_perm, rollout.x, rollout, lam=loss_cfg["lam"], epochs=train_cfg["ppo_epochs"],
                       minibatch=train_cfg["minibatch"], target_kl=train_cfg["target_kl"])
   ok = (out.skipped == 0).astype(jnp.int32)  # the update counts as applied only if no minibatch step was skipped
-  metrics = dict(out.metrics, **{"nonfinite": 1 - ok, "ppo/advantage_mean": jnp.mean(out.advantages)})
+  metrics = dict(out.metrics, **{"nonfinite": 1 - ok, "ppo/advantage_mean": jnp.mean(out.advantages),
+                                 "ppo/lr": config["optim"]["lr"] * lr_fraction(state.ppo_steps, config)})
   state = state.replace(params=base.replace(**out.params), policy_opt_state=out.opt_state, key=key,
                         ppo_steps=state.ppo_steps + ok, nonfinite_steps=state.nonfinite_steps + 1 - ok)
   return state, metrics, (out.advantages, out.returns)
