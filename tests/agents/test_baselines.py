@@ -367,6 +367,30 @@ def test_ppo_stack_update_stops_early_at_its_target_kl(target_kl):
     assert "ppo/kl_stop_frac" not in m and _max_change(state.params, before) > 0
 
 
+def test_ppo_stack_anneals_its_step_size_and_sac_stack_refuses_it():
+  """optim.anneal_lr: ppo_stack's update after k updates equals a constant-lr update at lr * (1 - k / N)."""
+  got = {}
+  for name, anneal, scale in (("annealed", True, 1.0), ("at_fraction", False, None)):
+    c = _config("ppo_stack")
+    c.train.minibatch = 8
+    n = learner_lib.rl_updates(c)
+    k = n // 4
+    c.optim.anneal_lr = anneal
+    if scale is None:
+      c.optim.lr = c.optim.lr * (1.0 - k / n)
+    state, ro = _ppo_stack_update_inputs(c)
+    before = jax.tree_util.tree_map(np.array, state.params)
+    state, m = ppo_stack.make_update(c)(state.replace(updates=jnp.asarray(k, jnp.int32)), ro)
+    assert int(m["nonfinite"]) == 0 and _max_change(state.params, before) > 0
+    got[name] = (jax.tree_util.tree_map(np.array, state.params), float(m["ppo/lr"]))
+  chex.assert_trees_all_close(got["annealed"][0], got["at_fraction"][0], atol=1e-7, rtol=1e-5)
+  assert got["annealed"][1] == pytest.approx(got["at_fraction"][1], rel=1e-6)
+  c = _config("sac_stack")
+  c.optim.anneal_lr = True
+  with pytest.raises(ValueError, match="anneal_lr"):
+    config_lib.validate(c)
+
+
 # ----------------------------------------------------------------------------- bad input
 
 

@@ -456,3 +456,61 @@ def test_pretrain_lr_scale_equals_a_larger_lr_in_stage1(small_params, batches, h
       state, _ = learner.pretrain_step(state, batch)
     got[name] = host_copy({n: getattr(state.params, n) for n in REP})
   chex.assert_trees_all_close(got["scaled"], got["lr"], atol=1e-6, rtol=1e-5)
+
+
+def test_anneal_lr_runs_update_k_at_its_fraction_of_lr(small_params, batches, host_copy):
+  """With optim.anneal_lr, the PPO update after k updates lands exactly where a constant-lr update at
+  lr * (1 - k / N) does (every minibatch of both epochs, weight decay included), and so does the
+  representation update that follows it; Stage 1 is not annealed; the optimiser states keep one
+  structure, so checkpoints with and without annealing restore into each other."""
+  spec = nets.ActionSpec("discrete", 3)
+  batch, policy, rollout = batches.rep(spec), batches.policy(spec), batches.rollout(spec)
+  before = host_copy(small_params["discrete"])
+  base = small_config(q_head=True)
+  base.optim.weight_decay = 0.1
+  n = learner_lib.rl_updates(base)
+  assert n == -(-(base.train.total_steps - base.train.pretrain_steps) // (base.train.num_envs * base.train.rollout_len))
+  k = n // 2
+  assert 0 < k < n
+  frac = 1.0 - k / n
+
+  def run(anneal: bool, lr: float):
+    cfg = small_config(q_head=True)
+    cfg.optim.weight_decay, cfg.optim.anneal_lr, cfg.optim.lr = 0.1, anneal, lr
+    learner = learner_lib.Learner(cfg)
+    state = learner_lib.init_state(jax.random.PRNGKey(1), jax.tree_util.tree_map(jnp.asarray, host_copy(before)), cfg)
+    state = state.replace(ppo_steps=jnp.asarray(k, jnp.int32))
+    trees = (jax.tree_util.tree_structure(state.rep_opt_state), jax.tree_util.tree_structure(state.policy_opt_state))
+    stage1, _ = learner.pretrain_step(jax.tree_util.tree_map(jnp.copy, state), batch)
+    state, ppo_metrics, _ = learner.ppo_update(state, rollout)
+    state, rep_metrics = learner.representation_update(state, batch, policy)
+    assert int(ppo_metrics["nonfinite"]) == 0 and int(rep_metrics["nonfinite"]) == 0
+    assert (jax.tree_util.tree_structure(state.rep_opt_state), jax.tree_util.tree_structure(state.policy_opt_state)) == trees
+    return host_copy(stage1.params), host_copy(state.params), float(ppo_metrics["ppo/lr"])
+
+  lr = base.optim.lr
+  s1_annealed, annealed, annealed_lr = run(True, lr)
+  s1_const, at_fraction, fraction_lr = run(False, lr * frac)
+  s1_full, full, _ = run(False, lr)
+  chex.assert_trees_all_close(annealed, at_fraction, atol=1e-7, rtol=1e-5)
+  np.testing.assert_allclose([annealed_lr, fraction_lr], [lr * frac] * 2, rtol=1e-6)
+  chex.assert_trees_all_close(s1_annealed, s1_full, atol=1e-7, rtol=1e-5)  # Stage 1 keeps lr
+  # ... and the annealed steps are really shorter than the full-lr ones.
+  for name in POLICY[:2] + REP:
+    step = lambda p: np.sqrt(sum(float(np.sum((np.asarray(a) - b) ** 2)) for a, b in
+                                 zip(jax.tree_util.tree_leaves(getattr(p, name)),
+                                     jax.tree_util.tree_leaves(getattr(before, name)))))
+    assert step(annealed) < 0.8 * step(full), name
+
+
+def test_lr_fraction_goes_linearly_from_one_to_one_over_n():
+  cfg = rl.freeze_config(small_config())
+  assert float(learner_lib.lr_fraction(5, cfg)) == 1.0  # off by default
+  cfg["optim"]["anneal_lr"] = True
+  t = cfg["train"]
+  t["total_steps"] = t["pretrain_steps"] + 10 * t["num_envs"] * t["rollout_len"] - 1  # a last, partial rollout
+  n = learner_lib.rl_updates(cfg)
+  assert n == 10
+  got = np.array([float(learner_lib.lr_fraction(k, cfg)) for k in range(n + 3)])
+  np.testing.assert_allclose(got[:n], 1.0 - np.arange(n) / n, rtol=1e-6)
+  np.testing.assert_allclose(got[n:], 1.0 / n, rtol=1e-6)  # clipped past the schedule, never 0 or negative
