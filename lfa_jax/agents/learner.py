@@ -3,6 +3,8 @@
 Two optimiser groups, each Adam(3e-4, 0.9, 0.999) with decoupled weight decay
 1e-5 and global-norm clipping at 1.0: the representation group
 (encoder, decoder, predictor) and the policy group (actor, critic, Q head).
+With `optim.anneal_lr` both groups' Stage 2 step sizes fall linearly to 0 over the
+RL stage's PPO updates (`lr_fraction`); Stage 1 is never annealed.
 
 * `pretrain_step(state, batch)`: Stage 1, L_VAE + L_pred on replay pairs.
 * `representation_update(state, batch, policy_batch)`: Stage 2, the joint loss.
