@@ -87,10 +87,10 @@ def make_optimizer(optim_cfg: Mapping[str, Any], lr_frac=1.0) -> optax.GradientT
 def rl_updates(config: Mapping[str, Any]) -> int:
   """How many PPO updates (one per rollout) the RL stage makes: Stage 2 runs from
   train.pretrain_steps to train.total_steps in rollouts of num_envs x rollout_len steps
-  (a baseline has no Stage 1: its pretrain_steps is 0)."""
+  (a baseline has no Stage 1: its pretrain_steps is 0); 0 if there are no RL steps."""
   t = config["train"]
   size = int(t["num_envs"]) * int(t["rollout_len"])
-  return max(1, -(-(int(t["total_steps"]) - int(t["pretrain_steps"])) // size))
+  return -(-max(0, int(t["total_steps"]) - int(t["pretrain_steps"])) // size)
 
 
 def lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array:
@@ -99,7 +99,7 @@ def lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array
   last of the N = `rl_updates(config)` (as CleanRL's anneal_lr), float32 []."""
   if not config["optim"].get("anneal_lr", False):
     return jnp.ones((), jnp.float32)
-  n = rl_updates(config)
+  n = max(1, rl_updates(config))
   return jnp.clip(1.0 - jnp.asarray(updates_done, jnp.float32) / n, 1.0 / n, 1.0)
 
 
@@ -188,13 +188,14 @@ def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, d
     return losses.ppo_loss_from_config(base.replace(**group), mb, loss_cfg)
 
   key, k_perm = jax.random.split(state.key)
-  opt = make_optimizer(config["optim"], lr_fraction(state.ppo_steps, config))
-  out = rl.ppo_update(loss_fn, opt, _group(base, POLICY_GROUP), state.policy_opt_state,
-                      k_perm, rollout.x, rollout, lam=loss_cfg["lam"], epochs=train_cfg["ppo_epochs"],
+  frac = lr_fraction(state.ppo_steps, config)
+  out = rl.ppo_update(loss_fn, make_optimizer(config["optim"], frac), _group(base, POLICY_GROUP),
+                      state.policy_opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
+                      epochs=train_cfg["ppo_epochs"],
                       minibatch=train_cfg["minibatch"], target_kl=train_cfg["target_kl"])
   ok = (out.skipped == 0).astype(jnp.int32)  # the update counts as applied only if no minibatch step was skipped
   metrics = dict(out.metrics, **{"nonfinite": 1 - ok, "ppo/advantage_mean": jnp.mean(out.advantages),
-                                 "ppo/lr": config["optim"]["lr"] * lr_fraction(state.ppo_steps, config)})
+                                 "ppo/lr": config["optim"]["lr"] * frac})
   state = state.replace(params=base.replace(**out.params), policy_opt_state=out.opt_state, key=key,
                         ppo_steps=state.ppo_steps + ok, nonfinite_steps=state.nonfinite_steps + 1 - ok)
   return state, metrics, (out.advantages, out.returns)

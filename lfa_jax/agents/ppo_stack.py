@@ -109,14 +109,15 @@ def update_step(state: PPOState, rollout: learner_lib.Rollout, config) -> tuple[
   """One PPO update (`rl.ppo_update` on `stack_ppo_loss`) of all params on a rollout; `config` frozen."""
   loss_cfg, train_cfg = config["loss"], config["train"]
   key, k_perm = jax.random.split(state.key)
-  opt = learner_lib.make_optimizer(config["optim"], learner_lib.lr_fraction(state.updates, config))
-  out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg), opt,
+  frac = learner_lib.lr_fraction(state.updates, config)
+  out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg),
+                      learner_lib.make_optimizer(config["optim"], frac),
                       state.params, state.opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
                       epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"],
                       target_kl=train_cfg["target_kl"])
   metrics = dict(out.metrics, **{"ppo/grad_norm": out.grad_norm, "nonfinite": out.skipped,
                                  "ppo/advantage_mean": jnp.mean(out.advantages),
-                                 "ppo/lr": config["optim"]["lr"] * learner_lib.lr_fraction(state.updates, config)})
+                                 "ppo/lr": config["optim"]["lr"] * frac})
   state = state.replace(params=out.params, opt_state=out.opt_state, key=key, updates=state.updates + 1,
                         nonfinite_steps=state.nonfinite_steps + out.skipped)
   return state, metrics

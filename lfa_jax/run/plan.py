@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from typing import Optional
 
@@ -264,7 +263,7 @@ def estimate(config, timings: Timings, eval_len: Optional[float] = None) -> dict
   out["pretrain_s"] = t.pretrain_epochs * batches * timings.pretrain_ms / 1000
   out["stage1_s"] = out["collect_s"] + out["pretrain_s"]
   steps2 = max(0, int(t.total_steps) - int(t.pretrain_steps))
-  rollouts = math.ceil(steps2 / size)
+  rollouts = learner_lib.rl_updates(config)
   end = int(t.pretrain_steps) + rollouts * size
   lfa = config.get("algo", "lfa") == "lfa"
   n_rep = 0 if config.variant == "fixedrep" or not lfa else end // t.rep_every - t.pretrain_steps // t.rep_every
