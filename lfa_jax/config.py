@@ -415,18 +415,17 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   (100 epochs over the random data) would take many hours.
 
   * train.total_steps 1M -> 200k: the budget that fits one long background run.
-  * train.pretrain_steps 50k -> 10k and train.pretrain_epochs 100 -> 20: Stage 1 is 760 to
-    780 updates (38 or 39 full batches of 256 an epoch; episode ends remove a few pairs),
-    about 13 to 17 minutes at 1.0 to 1.3 s an update with AMX-BF16 (about 35 minutes in
-    float32 on a 2-core CPU without native bf16), instead of about 5.5 hours (100 epochs x
-    195 batches). At the 3 epochs used first (117 updates) the VAE had barely left the mean
-    frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300); at 15 epochs (585
-    updates) Take Cover's held-out gap closed was 0.567, at 20 it is 0.655
-    (bin/rep_levers.py). train.pretrain_batch 128 halves the time
-    of Stage 1 at the same number of updates (10 epochs), but on Take Cover in the training
-    loop it closed less of the gap on 4 of 5 seeds (mean 0.498 against 0.554); with
-    optim.pretrain_lr_scale 2 as well it closed as much as 256 (0.513 against 0.531 on four
-    seeds) with a worse predictor (0.665 against 0.612 of copying), so it stays an option.
+  * train.pretrain_steps 50k -> 10k, train.pretrain_epochs 100 -> 10, train.pretrain_batch 64 and
+    optim.pretrain_lr_scale 2: Stage 1 is about 1,540 updates (154 or 156 full batches of 64 an
+    epoch; episode ends remove a few pairs) at twice the step size, about 19 minutes in float32 on
+    a 2-core CPU without native bf16, instead of about 5.5 hours (100 epochs x 195 batches of 256).
+    On a CPU an update's cost is proportional to its batch, so an epoch of 64 costs what an epoch
+    of 128 or 256 does. At the 3 epochs used first (117 updates of 256) the VAE had barely left the
+    mean frame (held-out pixel R^2 0.14 after 100 updates, 0.33 after 300). On Take Cover in the
+    training loop, over four seeds, the held-out gap closed after Stage 1 was 0.513 on average for
+    10 epochs of 128 at twice the step size and 0.531 for 20 epochs of 256 (twice the time); 10
+    epochs of 64 at twice the step size closed more than either on every seed (README:
+    Representation health).
   * train.rep_every 100 -> 200: half the representation updates (1,000 over the run
     instead of 2,000), so Stage 2 fits a background run of about an hour.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
@@ -443,7 +442,9 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """
   c.train.total_steps = 200_000
   c.train.pretrain_steps = 10_000
-  c.train.pretrain_epochs = 20
+  c.train.pretrain_epochs = 10
+  c.train.pretrain_batch = 64
+  c.optim.pretrain_lr_scale = 2.0
   c.train.rep_every = 200
   c.train.policy_batch = 128
   c.net.compute_dtype = "auto"
@@ -471,4 +472,5 @@ def baseline_config(c: ml_collections.ConfigDict, algo: str, frame_stack: int = 
     c.train.pretrain_steps = 0
     c.train.pretrain_epochs = 0
     c.train.pretrain_batch = 0
+    c.optim.pretrain_lr_scale = 1.0  # no Stage 1 to scale
   return validate(c)

@@ -42,9 +42,12 @@ SPECS = {
 
 
 # Values changed on purpose since the presets replaced the files: (old file) -> {field: value now}.
-# The cpu budget's Stage 1 went from 15 to 20 epochs (780 updates) when 585 left Take Cover's
-# held-out gap closed at 0.567 and 780 took it to 0.655 (README: Representation health).
-CHANGED = {name: {"train.pretrain_epochs": 20} for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")}
+# The cpu budget's Stage 1 went from 15 epochs of 256 to 20 when 585 updates left Take Cover's held-out
+# gap closed at 0.567 and 780 took it to 0.655, then to 10 epochs of 64 at twice the step size (about
+# 1,540 updates in the time of 770 at 128), which closed more of it than 20 epochs of 256 on every seed
+# measured in the training loop (README: Representation health).
+CHANGED = {name: {"train.pretrain_epochs": 10, "train.pretrain_batch": 64, "optim.pretrain_lr_scale": 2.0}
+           for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")}
 
 
 def _flat(d, prefix=""):

@@ -16,10 +16,10 @@ def _cpu_config(*overrides):
 def test_estimate_sums_the_takecover_cpu_schedule():
   c = _cpu_config()
   est = plan.estimate(c, TIMINGS)
-  # Stage 1: 10k random steps in chunks of 8 x 256; 20 epochs over 9,992 pairs in batches of 256.
+  # Stage 1: 10k random steps in chunks of 8 x 256; 10 epochs over 9,992 pairs in batches of 64.
   assert est["collect_s"] == pytest.approx(10_000 / 2048 * 1.0)
-  assert est["pretrain_batches_per_epoch"] == 39
-  assert est["pretrain_s"] == pytest.approx(20 * 39 * 0.1)
+  assert est["pretrain_batches_per_epoch"] == 9_992 // 64 == 156
+  assert est["pretrain_s"] == pytest.approx(10 * 156 * 0.1)
   # Stage 2: 93 rollouts take the run from 10,000 to 200,464 steps; one update every 200 steps.
   assert (est["rollouts"], est["rep_updates"]) == (93, 200_464 // 200 - 10_000 // 200)
   assert est["rep_s"] == pytest.approx(952 * 1.0)
@@ -100,17 +100,20 @@ def test_env_measurement_is_skipped_or_noted_never_fatal():
 
 
 def test_a_stage1_batch_of_its_own_changes_stage1_only():
-  """pretrain_batch 0 means rep_batch (256 here); 128 gives twice the batches an epoch and the same Stage 2."""
+  """The cpu budget pre-trains at batch 64 and Stage 2 at rep_batch 256; 128 gives half the batches an epoch
+  and the same Stage 2; pretrain_batch 0 means rep_batch."""
   c = _cpu_config()
-  assert (c.train.pretrain_batch, c.train.rep_batch) == (0, 256)
+  assert (c.train.pretrain_batch, c.train.rep_batch) == (64, 256)
   base = plan.estimate(c, TIMINGS)
   est = plan.estimate(_cpu_config("train.pretrain_batch=128"), TIMINGS)
   assert (est["pretrain_batch"], est["pretrain_batches_per_epoch"]) == (128, 9_992 // 128) == (128, 78)
-  assert est["pretrain_s"] == pytest.approx(20 * 78 * 0.1)
+  assert est["pretrain_s"] == pytest.approx(10 * 78 * 0.1)
   assert est["stage2_s"] == pytest.approx(base["stage2_s"])
-  assert plan.estimate(_cpu_config("train.pretrain_batch=256"), TIMINGS) == base
+  assert plan.estimate(_cpu_config("train.pretrain_batch=64"), TIMINGS) == base
+  same_as_rep = plan.estimate(_cpu_config("train.pretrain_batch=0"), TIMINGS)
+  assert (same_as_rep["pretrain_batch"], same_as_rep["pretrain_batches_per_epoch"]) == (256, 39)
   assert "78 batches of 128" in plan.report(_cpu_config("train.pretrain_batch=128"), TIMINGS, est)
-  assert "39 batches of 256" in plan.report(c, TIMINGS, base)
+  assert "156 batches of 64" in plan.report(c, TIMINGS, base)
 
 
 def test_measure_times_the_pretrain_step_at_stage1s_own_batch():
