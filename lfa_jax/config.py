@@ -132,6 +132,10 @@ def default_config() -> ml_collections.ConfigDict:
   # lr x (1 - k / N), and Stage 2's representation updates take their rollout's value; Stage 1 keeps its
   # own. PPO agents only (lfa, ppo_stack). False: a constant lr, the paper's.
   c.optim.anneal_lr = False
+  # Anneal Stage 1's step size linearly to 0 over its planned updates (pretrain_epochs x full batches
+  # an epoch): update k of N runs at pretrain_lr_scale x lr x (1 - k / N). Stage 2 starts again at lr.
+  # False: a constant step size, the paper's.
+  c.optim.pretrain_anneal_lr = False
 
   c.train = ml_collections.ConfigDict()
   # Total environment (agent) steps, pre-training included.
@@ -472,5 +476,6 @@ def baseline_config(c: ml_collections.ConfigDict, algo: str, frame_stack: int = 
     c.train.pretrain_steps = 0
     c.train.pretrain_epochs = 0
     c.train.pretrain_batch = 0
-    c.optim.pretrain_lr_scale = 1.0  # no Stage 1 to scale
+    c.optim.pretrain_lr_scale = 1.0  # no Stage 1 to scale or anneal
+    c.optim.pretrain_anneal_lr = False
   return validate(c)

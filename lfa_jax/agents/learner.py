@@ -4,7 +4,8 @@ Two optimiser groups, each Adam(3e-4, 0.9, 0.999) with decoupled weight decay
 1e-5 and global-norm clipping at 1.0: the representation group
 (encoder, decoder, predictor) and the policy group (actor, critic, Q head).
 With `optim.anneal_lr` both groups' Stage 2 step sizes fall linearly to 0 over the
-RL stage's PPO updates (`lr_fraction`); Stage 1 is never annealed.
+RL stage's PPO updates (`lr_fraction`); with `optim.pretrain_anneal_lr` the representation's
+Stage 1 step size falls linearly to 0 over Stage 1's updates (`pretrain_lr_fraction`).
 
 * `pretrain_step(state, batch)`: Stage 1, L_VAE + L_pred on replay pairs.
 * `representation_update(state, batch, policy_batch)`: Stage 2, the joint loss.
@@ -103,6 +104,26 @@ def lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array
   return jnp.clip(1.0 - jnp.asarray(updates_done, jnp.float32) / n, 1.0 / n, 1.0)
 
 
+def pretrain_updates(config: Mapping[str, Any]) -> int:
+  """How many Stage 1 updates the schedule plans: train.pretrain_epochs x the full batches of
+  train.pretrain_batch pairs the replay holds (`config.pretrain_pairs`; episode ends can remove a
+  batch or two an epoch, so a run makes at most this many); 0 without pre-training."""
+  t = config["train"]
+  batch = int(t.get("pretrain_batch", 0) or t["rep_batch"])
+  pairs = max(0, min(int(t["pretrain_steps"]), int(t["replay_capacity"])) - int(t["num_envs"]))
+  return int(t["pretrain_epochs"]) * (pairs // batch)
+
+
+def pretrain_lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array:
+  """The step-size multiplier of the Stage 1 update that follows `updates_done` of them: 1 without
+  `optim.pretrain_anneal_lr`; with it, linear from 1 at the first to 1/N at the last of the
+  N = `pretrain_updates(config)`, and 1/N past it (never 0), float32 []."""
+  if not config["optim"].get("pretrain_anneal_lr", False):
+    return jnp.ones((), jnp.float32)
+  n = max(1, pretrain_updates(config))
+  return jnp.clip(1.0 - jnp.asarray(updates_done, jnp.float32) / n, 1.0 / n, 1.0)
+
+
 def scale_component(name: str, scale: float) -> optax.GradientTransformation:
   """Multiplies the updates of one component of a parameter group (a dict such as {'encoder': ...,
   'predictor': ...}) by `scale`; other components and groups without it pass unchanged."""
@@ -122,7 +143,7 @@ def make_rep_optimizer(optim_cfg: Mapping[str, Any], stage1: bool = False,
   keeps none, so the two chains' states have one structure): Adam's update is proportional to its
   step size, so scaling the update is Adam at `pretrain_lr_scale * lr`.
   With both scales 1 this is `make_optimizer` itself, so checkpoints match. `lr_frac` multiplies
-  the step size as in `make_optimizer` (Stage 2's annealing; Stage 1 passes 1)."""
+  the step size as in `make_optimizer` (Stage 2's or Stage 1's annealing)."""
   scale = float(optim_cfg.get("pred_lr_scale", 1.0))
   stage1_scale = float(optim_cfg.get("pretrain_lr_scale", 1.0))
   parts = [make_optimizer(optim_cfg, lr_frac)]
@@ -159,9 +180,14 @@ def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) ->
   """One representation update (policy_batch None: Stage 1's L_VAE + L_pred); `config` frozen.
 
   In Stage 2 it follows the PPO update of its rollout, so with `optim.anneal_lr` it takes that
-  update's step-size fraction (`lr_fraction` of ppo_steps - 1); Stage 1 is never annealed."""
+  update's step-size fraction (`lr_fraction` of ppo_steps - 1). In Stage 1, rep_steps counts
+  the updates done (a fresh state starts it at 0), and `optim.pretrain_anneal_lr` scales the step
+  by `pretrain_lr_fraction` of it."""
   stage1 = policy_batch is None
-  frac = 1.0 if stage1 else lr_fraction(jnp.maximum(state.ppo_steps - 1, 0), config)
+  if stage1:
+    frac = pretrain_lr_fraction(state.rep_steps, config)
+  else:
+    frac = lr_fraction(jnp.maximum(state.ppo_steps - 1, 0), config)
   opt = make_rep_optimizer(config["optim"], stage1=stage1, lr_frac=frac)
   key, k_loss = jax.random.split(state.key)
   loss_fn = functools.partial(losses.representation_loss, batch=batch, policy_batch=policy_batch,

@@ -514,3 +514,58 @@ def test_lr_fraction_goes_linearly_from_one_to_one_over_n():
   got = np.array([float(learner_lib.lr_fraction(k, cfg)) for k in range(n + 3)])
   np.testing.assert_allclose(got[:n], 1.0 - np.arange(n) / n, rtol=1e-6)
   np.testing.assert_allclose(got[n:], 1.0 / n, rtol=1e-6)  # clipped past the schedule, never 0 or negative
+
+
+def test_pretrain_lr_fraction_goes_linearly_over_stage_1s_planned_updates():
+  cfg = rl.freeze_config(small_config())
+  assert float(learner_lib.pretrain_lr_fraction(7, cfg)) == 1.0  # off by default
+  cfg["optim"]["pretrain_anneal_lr"] = True
+  t = cfg["train"]
+  t.update(pretrain_steps=1000, replay_capacity=10_000, pretrain_batch=64, pretrain_epochs=3)
+  n = learner_lib.pretrain_updates(cfg)
+  assert n == 3 * ((1000 - t["num_envs"]) // 64)  # every stream loses its last pair
+  got = np.array([float(learner_lib.pretrain_lr_fraction(k, cfg)) for k in range(n + 3)])
+  np.testing.assert_allclose(got[:n], 1.0 - np.arange(n) / n, rtol=1e-6)
+  np.testing.assert_allclose(got[n:], 1.0 / n, rtol=1e-6)  # clipped, never 0 or negative
+  t["pretrain_epochs"] = 0
+  assert learner_lib.pretrain_updates(cfg) == 0 and float(learner_lib.pretrain_lr_fraction(0, cfg)) == 1.0
+
+
+def test_pretrain_anneal_lr_runs_stage_1_update_k_at_its_fraction(small_params, batches, host_copy):
+  """With optim.pretrain_anneal_lr, the Stage 1 update after k of them lands where a constant update at
+  pretrain_lr_scale * lr * (1 - k / N) does; Stage 2's representation update keeps lr; the optimiser
+  state keeps one structure."""
+  spec = nets.ActionSpec("discrete", 3)
+  batch, policy = batches.rep(spec), batches.policy(spec)
+  before = host_copy(small_params["discrete"])
+  base = small_config()
+  n = learner_lib.pretrain_updates(base)
+  assert n > 2
+  k = n // 2
+  frac = 1.0 - k / n
+
+  def run(anneal: bool, lr: float):
+    cfg = small_config()
+    cfg.optim.weight_decay, cfg.optim.pretrain_lr_scale = 0.1, 2.0
+    cfg.optim.pretrain_anneal_lr, cfg.optim.lr = anneal, lr
+    learner = learner_lib.Learner(cfg)
+    state = learner_lib.init_state(jax.random.PRNGKey(1), jax.tree_util.tree_map(jnp.asarray, host_copy(before)), cfg)
+    state = state.replace(rep_steps=jnp.asarray(k, jnp.int32))
+    tree = jax.tree_util.tree_structure(state.rep_opt_state)
+    stage2, m2 = learner.representation_update(jax.tree_util.tree_map(jnp.copy, state), batch, policy)
+    state, m1 = learner.pretrain_step(state, batch)
+    assert int(m1["nonfinite"]) == 0 and int(m2["nonfinite"]) == 0 and int(state.rep_steps) == k + 1
+    assert jax.tree_util.tree_structure(state.rep_opt_state) == tree
+    return host_copy(state.params), host_copy(stage2.params)
+
+  lr = base.optim.lr
+  annealed, s2_annealed = run(True, lr)
+  at_fraction, _ = run(False, lr * frac)
+  full, s2_full = run(False, lr)
+  chex.assert_trees_all_close(annealed, at_fraction, atol=1e-7, rtol=1e-5)
+  chex.assert_trees_all_close(s2_annealed, s2_full, atol=1e-7, rtol=1e-5)  # Stage 2 keeps lr
+  for name in REP:
+    step = lambda p: np.sqrt(sum(float(np.sum((np.asarray(a) - b) ** 2)) for a, b in
+                                 zip(jax.tree_util.tree_leaves(getattr(p, name)),
+                                     jax.tree_util.tree_leaves(getattr(before, name)))))
+    assert step(annealed) < 0.8 * step(full), name
