@@ -224,8 +224,10 @@ def default_config() -> ml_collections.ConfigDict:
 
 
 def pretrain_batch(config) -> int:
-  """Stage 1's batch size: train.pretrain_batch, or train.rep_batch where it is 0 or absent (older configs)."""
-  return int(config.train.get("pretrain_batch", 0) or config.train.rep_batch)
+  """Stage 1's batch size: train.pretrain_batch, or train.rep_batch where it is 0 or absent (older configs).
+  `config` is a ConfigDict or its frozen dict."""
+  t = config["train"]
+  return int(t.get("pretrain_batch", 0) or t["rep_batch"])
 
 
 def pretrain_pairs(config) -> int:
@@ -233,9 +235,10 @@ def pretrain_pairs(config) -> int:
 
   The replay keeps min(train.pretrain_steps, train.replay_capacity) steps, and each of the
   train.num_envs streams loses one pair at its last step (episode ends lose a few more).
+  `config` is a ConfigDict or its frozen dict.
   """
-  t = config.train
-  return max(0, min(int(t.pretrain_steps), int(t.replay_capacity)) - int(t.num_envs))
+  t = config["train"]
+  return max(0, min(int(t["pretrain_steps"]), int(t["replay_capacity"])) - int(t["num_envs"]))
 
 
 def _is_group(value: Any) -> bool:

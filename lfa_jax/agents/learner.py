@@ -33,6 +33,7 @@ from flax import struct
 
 from lfa_jax.rl import losses
 from lfa_jax.nets import networks as nets
+from lfa_jax import config as config_lib
 from lfa_jax import rl
 
 REP_GROUP = ("encoder", "decoder", "predictor")
@@ -100,7 +101,12 @@ def lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array
   last of the N = `rl_updates(config)` (as CleanRL's anneal_lr), float32 []."""
   if not config["optim"].get("anneal_lr", False):
     return jnp.ones((), jnp.float32)
-  n = max(1, rl_updates(config))
+  return _linear_fraction(updates_done, rl_updates(config))
+
+
+def _linear_fraction(updates_done: jax.Array, n: int) -> jax.Array:
+  """1 - updates_done / n, clipped to [1/n, 1] (n at least 1), float32 []."""
+  n = max(1, n)
   return jnp.clip(1.0 - jnp.asarray(updates_done, jnp.float32) / n, 1.0 / n, 1.0)
 
 
@@ -108,10 +114,7 @@ def pretrain_updates(config: Mapping[str, Any]) -> int:
   """How many Stage 1 updates the schedule plans: train.pretrain_epochs x the full batches of
   train.pretrain_batch pairs the replay holds (`config.pretrain_pairs`; episode ends can remove a
   batch or two an epoch, so a run makes at most this many); 0 without pre-training."""
-  t = config["train"]
-  batch = int(t.get("pretrain_batch", 0) or t["rep_batch"])
-  pairs = max(0, min(int(t["pretrain_steps"]), int(t["replay_capacity"])) - int(t["num_envs"]))
-  return int(t["pretrain_epochs"]) * (pairs // batch)
+  return int(config["train"]["pretrain_epochs"]) * (config_lib.pretrain_pairs(config) // config_lib.pretrain_batch(config))
 
 
 def pretrain_lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array:
@@ -120,8 +123,7 @@ def pretrain_lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> 
   N = `pretrain_updates(config)`, and 1/N past it (never 0), float32 []."""
   if not config["optim"].get("pretrain_anneal_lr", False):
     return jnp.ones((), jnp.float32)
-  n = max(1, pretrain_updates(config))
-  return jnp.clip(1.0 - jnp.asarray(updates_done, jnp.float32) / n, 1.0 / n, 1.0)
+  return _linear_fraction(updates_done, pretrain_updates(config))
 
 
 def scale_component(name: str, scale: float) -> optax.GradientTransformation:
