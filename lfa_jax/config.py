@@ -434,8 +434,8 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     epochs of 64 at twice the step size closed more than either on every seed (README:
     Representation health).
   * optim.pretrain_anneal_lr True: Stage 1's step size falls linearly to 0 over its updates, at
-    no cost in time. On three of those seeds (123, 456, 789) it closed 0.021 to 0.041 more of the
-    gap than the same Stage 1 at a constant step size (0.593 to 0.663), the predictor level.
+    no cost in time. On four of those seeds it closed 0.015 to 0.041 more of the gap than the
+    same Stage 1 at a constant step size (0.593 to 0.688), the predictor level.
   * train.rep_every 100 -> 200: half the representation updates (1,000 over the run
     instead of 2,000), so Stage 2 fits a background run of about an hour.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.

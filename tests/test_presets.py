@@ -46,7 +46,7 @@ SPECS = {
 # gap closed at 0.567 and 780 took it to 0.655, then to 10 epochs of 64 at twice the step size (about
 # 1,540 updates in the time of 770 at 128), which closed more of it than 20 epochs of 256 on every seed
 # measured in the training loop (README: Representation health), and its step size annealed to 0 over
-# Stage 1, which closed more again on the three seeds measured.
+# Stage 1, which closed more again on the four seeds measured.
 CHANGED = {name: {"train.pretrain_epochs": 10, "train.pretrain_batch": 64, "optim.pretrain_lr_scale": 2.0,
                   "optim.pretrain_anneal_lr": True}
            for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")}

@@ -114,7 +114,8 @@ def pretrain_updates(config: Mapping[str, Any]) -> int:
   """How many Stage 1 updates the schedule plans: train.pretrain_epochs x the full batches of
   train.pretrain_batch pairs the replay holds (`config.pretrain_pairs`; episode ends can remove a
   batch or two an epoch, so a run makes at most this many); 0 without pre-training."""
-  return int(config["train"]["pretrain_epochs"]) * (config_lib.pretrain_pairs(config) // config_lib.pretrain_batch(config))
+  full_batches = config_lib.pretrain_pairs(config) // config_lib.pretrain_batch(config)
+  return int(config["train"]["pretrain_epochs"]) * full_batches
 
 
 def pretrain_lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array:
