@@ -436,6 +436,15 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   * optim.pretrain_anneal_lr True: Stage 1's step size falls linearly to 0 over its updates, at
     no cost in time. On four of those seeds it closed 0.015 to 0.041 more of the gap than the
     same Stage 1 at a constant step size (0.593 to 0.688), the predictor level.
+  * optim.pred_lr_scale 1 -> 3: the predictor's Adam steps 3 times larger (only the predictor's).
+    Stage 1's 1,550 updates left Defend the Line's predictor at 0.504 of copying, short of the 0.42
+    a one-frame predictor of that encoder reaches; at 3 it was 0.452, and Take Cover's went from 0.633
+    to 0.622 (its one-frame limit is about 0.61). The reconstruction was unchanged on both (gap
+    closed 0.792 and 0.691 against 0.792 and 0.688, seed 0).
+  * optim.anneal_lr True: Stage 2's step sizes (PPO's and the representation's) fall linearly to 0
+    over its PPO updates, as CleanRL's anneal_lr. On Take Cover, from the same Stage 1 checkpoint
+    on each of two seeds, the annealed final params led the constant-step ones by 70.7 and 116.8
+    tics greedy on 100 report episodes each (+93.7, standard error 41.3, over the 200).
   * train.rep_every 100 -> 200: half the representation updates (1,000 over the run
     instead of 2,000), so Stage 2 fits a background run of about an hour.
   * train.policy_batch 256 -> 128: the policy term's encoder pass is the third largest cost.
@@ -456,6 +465,8 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   c.train.pretrain_batch = 64
   c.optim.pretrain_lr_scale = 2.0
   c.optim.pretrain_anneal_lr = True
+  c.optim.pred_lr_scale = 3.0
+  c.optim.anneal_lr = True
   c.train.rep_every = 200
   c.train.policy_batch = 128
   c.net.compute_dtype = "auto"
@@ -471,6 +482,7 @@ def baseline_config(c: ml_collections.ConfigDict, algo: str, frame_stack: int = 
   Same env, seeds, step budget, evaluation, optimiser and PPO/SAC fields; the baseline sets
   `algo`, stacks `frame_stack` frames as input channels (4 by default) and has no Stage 1: every
   step of train.total_steps is an RL step (pretraining zeroed, so config.json says so).
+  Its optim.pred_lr_scale is 1 (there is no predictor). `sac_stack` also turns optim.anneal_lr off: it anneals PPO's updates, and SAC makes none.
   The LFA-only fields it carries (VAE, predictor, rep_every, ...) are unused.
   """
   if algo not in BASELINES:
@@ -485,4 +497,7 @@ def baseline_config(c: ml_collections.ConfigDict, algo: str, frame_stack: int = 
     c.train.pretrain_batch = 0
     c.optim.pretrain_lr_scale = 1.0  # no Stage 1 to scale or anneal
     c.optim.pretrain_anneal_lr = False
+    c.optim.pred_lr_scale = 1.0  # no predictor
+    if algo == "sac_stack":
+      c.optim.anneal_lr = False  # it anneals PPO's updates; SAC makes none
   return validate(c)

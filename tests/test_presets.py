@@ -46,10 +46,15 @@ SPECS = {
 # gap closed at 0.567 and 780 took it to 0.655, then to 10 epochs of 64 at twice the step size (about
 # 1,540 updates in the time of 770 at 128), which closed more of it than 20 epochs of 256 on every seed
 # measured in the training loop (README: Representation health), and its step size annealed to 0 over
-# Stage 1, which closed more again on the four seeds measured.
-CHANGED = {name: {"train.pretrain_epochs": 10, "train.pretrain_batch": 64, "optim.pretrain_lr_scale": 2.0,
-                  "optim.pretrain_anneal_lr": True}
-           for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")}
+# Stage 1, which closed more again on the four seeds measured; its predictor takes 3x larger steps,
+# which brought Defend the Line's to 0.45 of copying at no cost to the reconstruction. Stage 2's step
+# size is annealed too (optim.anneal_lr), for LFA and ppo_stack, after paired Take Cover runs on two
+# seeds; sac_stack has no PPO updates to anneal.
+_CPU_STAGE1 = {"train.pretrain_epochs": 10, "train.pretrain_batch": 64, "optim.pretrain_lr_scale": 2.0,
+               "optim.pretrain_anneal_lr": True, "optim.pred_lr_scale": 3.0}
+CHANGED = {**{name: dict(_CPU_STAGE1, **{"optim.anneal_lr": True})
+              for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")},
+           **{name: {"optim.anneal_lr": True} for name in ("takecover_ppo_stack_cpu", "carracing_ppo_stack_cpu")}}
 
 
 def _flat(d, prefix=""):
@@ -68,12 +73,14 @@ def _as_json(config) -> dict:
 
 def assert_same_as_old(config, name):
   """`config` is old file `name`'s config: equal on every field, except one whose default has changed since
-  (then the old file's value no longer says what the preset should be); a field added since is the default."""
+  (then the old file's value no longer says what the preset should be); a field added since is the default
+  unless CHANGED gives the preset's value."""
   got, want = _as_json(config), dict(OLD[name], **CHANGED.get(name, {}))
   then, now = FIXTURE["default"], _as_json(config_lib.default_config())
   assert set(got) == set(now)
   diff = {k: (got[k], want.get(k, now[k])) for k in got
-          if (k not in want and got[k] != now[k]) or (k in want and then.get(k) == now[k] and got[k] != want[k])}
+          if (k not in want and got[k] != now[k])
+          or (k in want and then.get(k, now[k]) == now[k] and got[k] != want[k])}
   assert not diff, f"{name}: field -> (preset, old file): {diff}"
 
 

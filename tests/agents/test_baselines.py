@@ -689,10 +689,14 @@ def test_baseline_config_keeps_the_experiment_and_drops_stage_1(algo):
   for group in ("eval", "sac"):
     assert c[group].to_dict() == lfa[group].to_dict()
   # The same optimiser; Stage 1's step-size scale (2 in the cpu budget) goes back to 1 with Stage 1,
-  # and its annealing is off.
+  # and its annealing is off; the predictor's scale (3) goes back to 1 with the predictor. PPO's
+  # annealing (on in the cpu budget) stays for ppo_stack; SAC has no PPO updates to anneal.
   assert lfa.optim.pretrain_lr_scale == 2.0 and c.optim.pretrain_lr_scale == 1.0
   assert lfa.optim.pretrain_anneal_lr and not c.optim.pretrain_anneal_lr
-  assert dict(c.optim.to_dict(), pretrain_lr_scale=2.0, pretrain_anneal_lr=True) == lfa.optim.to_dict()
+  assert lfa.optim.pred_lr_scale == 3.0 and c.optim.pred_lr_scale == 1.0
+  assert lfa.optim.anneal_lr and c.optim.anneal_lr == (algo == "ppo_stack")
+  assert dict(c.optim.to_dict(), pretrain_lr_scale=2.0, pretrain_anneal_lr=True, pred_lr_scale=3.0,
+              anneal_lr=True) == lfa.optim.to_dict()
   assert c.train.total_steps == lfa.train.total_steps and c.net.compute_dtype == "auto"
   assert (lfa.algo, lfa.env.frame_stack) == ("lfa", 1)  # a copy: the LFA config is unchanged
   # The baseline presets are this function of the LFA ones.
