@@ -482,7 +482,8 @@ def baseline_config(c: ml_collections.ConfigDict, algo: str, frame_stack: int = 
   Same env, seeds, step budget, evaluation, optimiser and PPO/SAC fields; the baseline sets
   `algo`, stacks `frame_stack` frames as input channels (4 by default) and has no Stage 1: every
   step of train.total_steps is an RL step (pretraining zeroed, so config.json says so).
-  Its optim.pred_lr_scale is 1 (there is no predictor). `sac_stack` also turns optim.anneal_lr off: it anneals PPO's updates, and SAC makes none.
+  Its optim.pred_lr_scale is 1 (there is no predictor). `sac_stack` also turns optim.anneal_lr
+  off: it anneals PPO's updates, and SAC makes none.
   The LFA-only fields it carries (VAE, predictor, rep_every, ...) are unused.
   """
   if algo not in BASELINES:

@@ -50,10 +50,9 @@ SPECS = {
 # which brought Defend the Line's to 0.45 of copying at no cost to the reconstruction. Stage 2's step
 # size is annealed too (optim.anneal_lr), for LFA and ppo_stack, after paired Take Cover runs on two
 # seeds; sac_stack has no PPO updates to anneal.
-_CPU_STAGE1 = {"train.pretrain_epochs": 10, "train.pretrain_batch": 64, "optim.pretrain_lr_scale": 2.0,
-               "optim.pretrain_anneal_lr": True, "optim.pred_lr_scale": 3.0}
-CHANGED = {**{name: dict(_CPU_STAGE1, **{"optim.anneal_lr": True})
-              for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")},
+_LFA_CPU = {"train.pretrain_epochs": 10, "train.pretrain_batch": 64, "optim.pretrain_lr_scale": 2.0,
+            "optim.pretrain_anneal_lr": True, "optim.pred_lr_scale": 3.0, "optim.anneal_lr": True}
+CHANGED = {**{name: _LFA_CPU for name in ("takecover_cpu", "carracing_cpu", "defendline_cpu")},
            **{name: {"optim.anneal_lr": True} for name in ("takecover_ppo_stack_cpu", "carracing_ppo_stack_cpu")}}
 
 
