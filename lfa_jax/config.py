@@ -440,7 +440,8 @@ def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     Stage 1's 1,550 updates left Defend the Line's predictor at 0.504 of copying, short of the 0.42
     a one-frame predictor of that encoder reaches; at 3 it was 0.452, and Take Cover's went from 0.633
     to 0.622 (its one-frame limit is about 0.61). The reconstruction was unchanged on both (gap
-    closed 0.792 and 0.691 against 0.792 and 0.688, seed 0).
+    closed 0.792 and 0.691 against 0.792 and 0.688, seed 0). Take Cover's 200k-step run from that
+    Stage 1 scored 701.7 greedy against 790.6 for the run at 1 (one run each, not settled).
   * optim.anneal_lr True: Stage 2's step sizes (PPO's and the representation's) fall linearly to 0
     over its PPO updates, as CleanRL's anneal_lr. On Take Cover, from the same Stage 1 checkpoint
     on each of two seeds, the annealed final params led the constant-step ones by 70.7 and 116.8
