@@ -33,7 +33,7 @@ case ${1:-} in
       mkdir -p "$runs/s$seed"
       cp -r "$out/pieces/s$seed/$variant" "$runs/s$seed/$variant"
     elif [[ $variant == joint && ! -d $runs/s$seed/joint ]]; then
-      echo "no LFA piece $out/pieces/s$seed/joint to start Stage 2 from" >&2
+      echo "no LFA piece $out/pieces/s$seed/joint to start Stage 2 from (results/ARCHIVE.md names the commit that holds it)" >&2
       exit 1
     fi
     python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants "$variant" --seeds "$seed" \

@@ -11,7 +11,7 @@ import subprocess
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-CAP_BYTES = 430_000_000  # target: 150_000_000
+CAP_BYTES = 345_000_000  # target: 150_000_000
 
 
 def tracked_bytes(repo: pathlib.Path, folder: str) -> int:
