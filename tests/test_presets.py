@@ -236,4 +236,4 @@ def test_every_documented_config_loads(monkeypatch):
         continue
       seen.add(arg)
       presets.load_config_file(arg)
-  assert "configs/takecover_cpu.py" in seen  # results/ keeps the old paths
+  assert "configs/experiment.py:takecover,cpu" in seen

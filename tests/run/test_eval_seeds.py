@@ -61,14 +61,14 @@ def test_dev_is_the_old_report_set_and_report_is_new():
   assert evaluation.env_seeds(c, "dev", 3) == [offset + 500_000 + j for j in range(3)]
   assert evaluation.env_seeds(c, "report", 3) == [offset + 2_000_000 + j for j in range(3)]
   assert evaluation.env_seeds(c, "select", 3) == [offset + j for j in range(3)]
-  # The committed Take Cover evaluation (labelled 'report' when it was written) ran on exactly the dev seeds.
+  # The committed Take Cover evaluation (labelled 'report' when it was written, 'dev' since) ran on exactly the
+  # dev seeds.
   committed = ROOT / "results" / "takecover" / "cpu_predlr3_s0"
   doc = json.loads((committed / "eval_100_final.json").read_text())
   run = ckpt_lib.load_config(committed)
-  assert doc["seed_set"] == "report" and "seed_set_version" not in doc
+  assert doc["seed_set"] == "dev" and doc["seed_set_version"] == evaluation.SEED_SET_VERSION
   assert doc["seeds"] == evaluation.env_seeds(run, "dev", 100)
   assert not set(doc["seeds"]) & set(evaluation.env_seeds(run, "report", 100))
-  assert evaluation.recorded_seed_set(doc) == "dev"
 
 
 def test_recorded_seed_set_reads_labels_by_when_they_were_written():
