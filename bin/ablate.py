@@ -1,9 +1,9 @@
 #!/usr/bin/env python
 """The paper's ablations (Table 4) and baselines (Table 5): every variant, all seeds of a variant in one process.
 
-  python bin/ablate.py --config configs/takecover_cpu.py --variants joint,nodp,rnn_pred,fixedrep \\
+  python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants joint,nodp,rnn_pred,fixedrep \\
       --seeds 0,42,123,456,789 --workdir runs/ablate
-  python bin/ablate.py --config configs/takecover_cpu.py --variants ppo_stack,sac_stack \\
+  python bin/ablate.py --config configs/experiment.py:takecover,cpu --variants ppo_stack,sac_stack \\
       --seeds 0,42,123,456,789 --workdir runs/ablate
   python bin/report.py runs/ablate        # -> ablations.md (Table 4) and baselines.md (Table 5)
 
@@ -40,7 +40,7 @@ _CONFIG = cli.define_config_flag()  # the LFA experiment every variant runs on
 _VARIANTS = flags.DEFINE_list("variants", ["joint", "nodp", "rnn_pred", "fixedrep"], "Variants to train, in order.")
 _SEEDS = flags.DEFINE_list("seeds", ["0", "42", "123", "456", "789"], "Seeds of every variant.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Parent folder: one subfolder per variant.", required=True)
-_SEED_EXEC = flags.DEFINE_enum("seed_exec", None, list(config_lib.SEED_EXECS),
+_SEED_EXEC = flags.DEFINE_enum("seed_exec", None, ["auto", *config_lib.SEED_EXECS],
                                "How the seed axis runs (default: the config's train.seed_exec).")
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
 _STOP_AFTER = flags.DEFINE_enum("stop_after", None, list(ablate.STOP_STAGES),

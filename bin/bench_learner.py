@@ -3,7 +3,7 @@
 
   python bin/bench_learner.py                      # C = 1 and 3, all paths
   python bin/bench_learner.py --channels 1 --paths matmul-f32,matmul-bf16 --repeats 5
-  python bin/bench_learner.py --plan --config configs/takecover_cpu.py --set train.rep_every=100
+  python bin/bench_learner.py --plan --config configs/experiment.py:takecover,cpu --set train.rep_every=100
 
 The first lines name the CPU, its bf16-relevant flags, and say so when bf16 is not native
 (then the bf16 paths are emulated). With --plan it runs the run-length planner of

@@ -1,11 +1,11 @@
 #!/usr/bin/env python
 """Seeds in one process vs separate runs: wall-clock per 10,000 env steps, its ratios and where it goes.
 
-  python bin/bench_seeds.py --config configs/takecover_cpu.py --steps 20000 \\
+  python bin/bench_seeds.py --config configs/experiment.py:takecover,cpu --steps 20000 \\
       --set train.pretrain_steps=10000 --set train.pretrain_epochs=1
-  python bin/bench_seeds.py --config configs/smoke.py --steps 1024 --seeds 0,1 \\
+  python bin/bench_seeds.py --config configs/experiment.py:smoke --steps 1024 --seeds 0,1 \\
       --set train.pretrain_steps=512 --set train.pretrain_epochs=1          # a smoke test
-  python bin/bench_seeds.py --config configs/takecover_ppo_stack_cpu.py --steps 4096 --seeds 0,1,2
+  python bin/bench_seeds.py --config configs/experiment.py:takecover,cpu,ppo_stack --steps 4096 --seeds 0,1,2
                                           # a baseline: lockstep seeds (vmap, map) vs a loop
 
 One run measures, each in a fresh child process (the parent times it, so process start,

@@ -31,7 +31,7 @@ Per cell:
 
 Ratios against LFA follow the table (the paper claims LFA trains 30 to 43% faster,
 uses about half the memory and has the lowest latency; this prints what it finds).
-Configs are configs/{env}.py and configs/{env}_{algo}.py; every size flag overrides them.
+Configs are the presets {env},{algo} (with ',cpu' under --cpu_configs); every size flag overrides them.
 """
 
 from __future__ import annotations
@@ -97,9 +97,8 @@ def _sizes(args: dict) -> dict:
 
 
 def _config(env: str, algo: str, sizes: dict, cpu: bool):
-  from lfa_jax.presets import load_config_file
-  name = env if algo == "lfa" else f"{env}_{algo}"
-  c = load_config_file(f"{name}_cpu" if cpu else name)
+  from lfa_jax.presets import get_config
+  c = get_config(",".join([env, algo] + (["cpu"] if cpu else [])))
   t, net = c.train, c.net
   for key, group, field in (("image_size", c.env, "image_size"), ("latent_dim", net, "latent_dim"),
                             ("hidden", net, "hidden"), ("conv_impl", net, "conv_impl"),

@@ -58,7 +58,11 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   if _OUT.value:
     layout.check_out_file(_OUT.value)  # before any episode runs, so a bad path loses no evaluation
-  evaluate.evaluate_workdir(agents, _WORKDIR.value, _STEP.value, _EPISODES.value, cli.int_list(_SEEDS), _SEED_SET.value,
+  seeds = cli.int_list(_SEEDS)
+  evaluate.check_arguments(_EPISODES.value, _MAX_STEPS.value, seeds, _SEED_SET.value, _ALL_SEEDS.value, _STEP.value,
+                           _SEED_INDEX.value, _VIDEO.value)
+  workdir = layout.Workdir.open(_WORKDIR.value)  # its config.json and seeds.json, read once for everything below
+  evaluate.evaluate_workdir(agents, workdir, _STEP.value, _EPISODES.value, seeds, _SEED_SET.value,
                             _POLICY.value, _OUT.value, _VIDEO.value, _MAX_STEPS.value, _SEED_INDEX.value,
                             all_seeds=_ALL_SEEDS.value)
   return 0

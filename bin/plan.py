@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Expected wall-clock of a config's Stage 1 and Stage 2 on this machine (lfa_jax.run.plan).
 
-  python bin/plan.py --config configs/takecover_cpu.py
-  python bin/plan.py --config configs/takecover_cpu.py --set train.rep_every=100 --repeats 2
+  python bin/plan.py --config configs/experiment.py:takecover,cpu
+  python bin/plan.py --config configs/experiment.py:takecover,cpu --set train.rep_every=100 --repeats 2
 
 Measures one pretrain_step, representation_update, ppo_update and acting call at the
 config's sizes, and a random chunk and a policy rollout through the config's envs, then

@@ -7,7 +7,7 @@ from the same random-policy frames, and is measured on the same held-out frames
 (`lfa_jax.analysis.health`) every `--every` updates. Prints one table and writes JSON
 (`lfa_jax.analysis.diagnose.stage1_levers`).
 
-  python bin/rep_levers.py --config configs/takecover_cpu.py --updates 300 --every 100 \
+  python bin/rep_levers.py --config configs/experiment.py:takecover,cpu --updates 300 --every 100 \
       --setting base: --setting gauss:loss.recon=gaussian \
       --setting gauss_frame:loss.recon=gaussian,net.input_norm=frame --out levers.json
 """

@@ -4,7 +4,8 @@ Every field has a one-line comment. Experiments (`lfa_jax.presets`, and config f
 such as `configs/experiment.py`) start from `default_config()` and override fields;
 they never add new ones. `validate(config)` rejects keys that the default does not
 know, so a typo is an error and not a silent no-op. Loading a `--config` by name,
-path or preset is `lfa_jax.presets.load_config_file`.
+path or preset is `lfa_jax.presets.load_config_file`; a workdir's saved config.json is
+read through `from_saved`, which holds it to every key of the default, no more and no less.
 """
 
 from __future__ import annotations
@@ -14,17 +15,18 @@ from typing import Any, Mapping, Optional
 import ml_collections
 
 from lfa_jax.errors import ConfigError, ConfigKeyError
-from lfa_jax.nets import layers
 
 VARIANTS = ("joint", "nodp", "rnn_pred", "fixedrep")
-SEED_EXECS = ("auto", "vmap", "map", "loop")
+# How the seeds of a multi-seed update run (lfa_jax.run.seeds); train.seed_exec is one of them or 'auto'.
+SEED_EXECS = ("vmap", "map", "loop")
 ALGOS = ("lfa", "ppo_stack", "sac_stack")
 INPUT_NORMS = ("none", "frame")
+# The values of net.conv_impl: the conv implementations of lfa_jax.nets.layers (one function, three kernels).
+CONV_IMPLS = ("flax", "matmul", "gemm")
+COMPUTE_DTYPES = ("float32", "bfloat16", "auto")
+RECONS = ("bce", "mse", "gaussian")
 # How an LFA agent acts in an evaluation (eval.policy, and bin/evaluate.py --policy besides 'random').
 EVAL_POLICIES = ("greedy", "sample")
-# Fields whose default changed after workdirs were written, with the value that a saved
-# config without the field ran with (used when an older workdir is loaded).
-LEGACY_VALUES = {"net.input_norm": "none"}
 BASELINES = ALGOS[1:]
 
 
@@ -227,10 +229,10 @@ def default_config() -> ml_collections.ConfigDict:
 
 
 def pretrain_batch(config) -> int:
-  """Stage 1's batch size: train.pretrain_batch, or train.rep_batch where it is 0 or absent (older configs).
+  """Stage 1's batch size: train.pretrain_batch, or train.rep_batch where it is 0.
   `config` is a ConfigDict or its frozen dict."""
   t = config["train"]
-  return int(t.get("pretrain_batch", 0) or t["rep_batch"])
+  return int(t["pretrain_batch"] or t["rep_batch"])
 
 
 def pretrain_pairs(config) -> int:
@@ -363,7 +365,7 @@ def _check_ranges(config: Mapping[str, Any]) -> None:
     if size is not _MISSING and size % 2 ** len(channels):
       raise ConfigError(f"env.image_size must be divisible by 2 ** len(net.channels) = {2 ** len(channels)} "
                        f"(each conv halves it), got {size}")
-  algo = config.get("algo", "lfa")
+  algo = config["algo"]
   total, pretrain = _field(config, "train.total_steps"), _field(config, "train.pretrain_steps")
   if algo == "lfa" and total is not _MISSING and pretrain is not _MISSING and total <= pretrain:
     raise ConfigError(f"train.total_steps ({total}) must be > train.pretrain_steps ({pretrain}): Stage 2, and "
@@ -371,51 +373,68 @@ def _check_ranges(config: Mapping[str, Any]) -> None:
 
 
 def validate(config: Mapping[str, Any]) -> Mapping[str, Any]:
-  """Raises on keys the default config does not have, on bad enum values and on numeric fields out of range."""
+  """Raises on keys the default config does not have, on bad enum values and on numeric fields out of range.
+
+  `config` holds every key of `default_config()` (an experiment starts from it; a saved one passes `from_saved`).
+  """
   _check_keys(config, default_config(), "")
   _check_ranges(config)
-  if "variant" in config and config["variant"] not in VARIANTS:
+  net, train, loss, sac, evals = config["net"], config["train"], config["loss"], config["sac"], config["eval"]
+  algo = config["algo"]
+  if config["variant"] not in VARIANTS:
     raise ConfigError(f"unknown variant '{config['variant']}'; expected one of {VARIANTS}")
-  net = config.get("net", {})
-  if net.get("conv_impl", "gemm") not in layers.IMPLS:
-    raise ConfigError(f"net.conv_impl must be one of {layers.IMPLS}, got {net['conv_impl']!r}")
-  if net.get("compute_dtype", "float32") not in ("float32", "bfloat16", "auto"):
-    raise ConfigError(f"net.compute_dtype must be 'float32', 'bfloat16' or 'auto', got {net['compute_dtype']!r}")
-  algo = config.get("algo", "lfa")
   if algo not in ALGOS:
     raise ConfigError(f"unknown algo {algo!r}; expected one of {ALGOS}")
-  frame_stack = config.get("env", {}).get("frame_stack", 1)
+  enums = (("net.conv_impl", net["conv_impl"], CONV_IMPLS), ("net.compute_dtype", net["compute_dtype"], COMPUTE_DTYPES),
+           ("train.seed_exec", train["seed_exec"], ("auto", *SEED_EXECS)), ("loss.recon", loss["recon"], RECONS),
+           ("net.input_norm", net["input_norm"], INPUT_NORMS), ("eval.policy", evals["policy"], EVAL_POLICIES))
+  for name, value, allowed in enums:
+    if value not in allowed:
+      raise ConfigError(f"{name} must be one of {allowed}, got {value!r}")
+  frame_stack = config["env"]["frame_stack"]
   if not isinstance(frame_stack, int) or frame_stack < 1:
     raise ConfigError(f"env.frame_stack must be an integer >= 1 (frames stacked as channels), got {frame_stack!r}")
   if algo == "lfa" and frame_stack != 1:
     raise ConfigError(f"algo 'lfa' takes no frame stack; env.frame_stack must be 1, got {frame_stack}")
-  sac = config.get("sac", {})
-  if not 0.0 < sac.get("tau", 0.005) <= 1.0:
+  if not 0.0 < sac["tau"] <= 1.0:
     raise ConfigError(f"sac.tau must be in (0, 1], got {sac['tau']!r}")
-  if sac.get("update_every", 1) < 1 or sac.get("batch", 256) < 1:
-    raise ConfigError("sac.update_every and sac.batch must be >= 1")
-  seed_exec = config.get("train", {}).get("seed_exec", "auto")
-  if seed_exec not in SEED_EXECS:
-    raise ConfigError(f"train.seed_exec must be one of {SEED_EXECS}, got {seed_exec!r}")
-  loss = config.get("loss", {})
-  if loss.get("recon", "bce") not in ("bce", "mse", "gaussian"):
-    raise ConfigError(f"loss.recon must be 'bce', 'mse' or 'gaussian', got {loss['recon']!r}")
-  if not loss.get("recon_sigma", 0.1) > 0:
+  if not loss["recon_sigma"] > 0:
     raise ConfigError(f"loss.recon_sigma must be > 0 (a std in [0, 1] pixel units, e.g. 0.1), got {loss['recon_sigma']!r}")
-  if not loss.get("free_bits", 0.0) >= 0:
+  if not loss["free_bits"] >= 0:
     raise ConfigError(f"loss.free_bits must be >= 0 nats per dimension, got {loss['free_bits']!r}")
-  if net.get("input_norm", "none") not in INPUT_NORMS:
-    raise ConfigError(f"net.input_norm must be one of {INPUT_NORMS}, got {net['input_norm']!r}")
-  eval_policy = config.get("eval", {}).get("policy", "greedy")
-  if eval_policy not in EVAL_POLICIES:
-    raise ConfigError(f"eval.policy must be one of {EVAL_POLICIES}, got {eval_policy!r}")
-  if eval_policy != "greedy" and algo != "lfa":
-    raise ConfigError(f"eval.policy {eval_policy!r} is for algo 'lfa'; the baselines ({algo!r} here) evaluate their "
-                     f"greedy policy: leave eval.policy at 'greedy'")
-  if config.get("optim", {}).get("anneal_lr", False) and algo == "sac_stack":
+  if evals["policy"] != "greedy" and algo != "lfa":
+    raise ConfigError(f"eval.policy {evals['policy']!r} is for algo 'lfa'; the baselines ({algo!r} here) evaluate "
+                      f"their greedy policy: leave eval.policy at 'greedy'")
+  if config["optim"]["anneal_lr"] and algo == "sac_stack":
     raise ConfigError("optim.anneal_lr anneals PPO's step size over its updates (algo 'lfa' or 'ppo_stack'); "
-                     "sac_stack has no PPO updates: leave optim.anneal_lr False")
+                      "sac_stack has no PPO updates: leave optim.anneal_lr False")
   return config
+
+
+def _flat_keys(d: Mapping[str, Any], prefix: str = "") -> set:
+  keys = set()
+  for k, v in d.items():
+    keys |= _flat_keys(v, f"{prefix}{k}.") if _is_group(v) else {f"{prefix}{k}"}
+  return keys
+
+
+def from_saved(saved: Mapping[str, Any], where: Any = "config.json") -> ml_collections.ConfigDict:
+  """The validated ConfigDict of a config saved as JSON (a workdir's config.json), lists back to tuples.
+
+  Nothing is filled in: `saved` must hold every key of `default_config()` and no other. A missing or
+  unknown key raises ConfigKeyError in one line naming them and `where` (the file).
+  """
+  want, have = _flat_keys(default_config()), _flat_keys(saved)
+  missing, unknown = sorted(want - have), sorted(have - want)
+  if missing or unknown:
+    what = "; ".join(part for part in (f"it lacks {', '.join(missing)}" if missing else "",
+                                       f"it has unknown key(s) {', '.join(unknown)}" if unknown else "") if part)
+    raise ConfigKeyError(f"{where} is not a config of this version ({what}): write every key of "
+                         f"lfa_jax.config.default_config() into it, with the values the run trained with")
+
+  def to_tuples(d):
+    return {k: to_tuples(v) if _is_group(v) else (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+  return validate(ml_collections.ConfigDict(to_tuples(saved)))
 
 
 def apply_cpu_budget(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

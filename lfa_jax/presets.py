@@ -31,11 +31,6 @@ So `takecover,cpu,ppo_stack` and `takecover,ppo_stack,cpu` are the same config: 
 baseline on the cpu-budget Take Cover experiment, with the same 200k steps and bfloat16 compute
 as LFA's, and no Stage 1 (the cpu budget's shorter Stage 1 does not come back after the baseline
 dropped it). A spec with two blocks of one kind, or none of the environment, is an error.
-
-Old config file names are their blocks joined by underscores, environment first:
-`takecover_ppo_stack_cpu` is `takecover,ppo_stack,cpu`, `smoke_sac_stack` is `smoke,sac_stack`
-(`legacy_spec`; `lfa_jax.presets.load_config_file` accepts them, as names or as
-`configs/<name>.py` paths).
 """
 
 from __future__ import annotations
@@ -54,6 +49,9 @@ from lfa_jax.errors import ConfigError
 absl_flags.disclaim_key_flags()
 
 KINDS = ("environment", "budget", "algorithm", "variant")
+# The config file of the checkout (configs/experiment.py), whose get_config(spec) is `get_config`, and its default spec.
+EXPERIMENT_FILE = "experiment.py"
+DEFAULT_SPEC = "takecover"
 # What the spec gets for a kind it does not name (None: nothing; the environment has no default).
 DEFAULTS = {"environment": None, "budget": None, "algorithm": "lfa", "variant": "joint"}
 
@@ -222,29 +220,6 @@ def describe() -> str:
   return "\n".join(lines)
 
 
-def legacy_spec(name: str) -> Optional[str]:
-  """The spec of an old config file name (its blocks joined by '_'), or None if `name` is not blocks.
-
-  'takecover_cpu' -> 'takecover,cpu', 'carracing_sac_stack_cpu' -> 'carracing,sac_stack,cpu',
-  'smoke' -> 'smoke'. Block names hold underscores themselves (ppo_stack, rnn_pred), so the
-  name is read left to right, taking the longest block name at each step. Whether the blocks
-  combine is `parse`'s to say. 'experiment' (the file configs/experiment.py) is the default
-  spec, 'takecover'.
-  """
-  if name == "experiment":
-    return "takecover"
-  parts, out, i = name.split("_"), [], 0
-  while i < len(parts):
-    for n in (3, 2, 1):
-      if "_".join(parts[i:i + n]) in BLOCKS:
-        out.append("_".join(parts[i:i + n]))
-        i += n
-        break
-    else:
-      return None
-  return ",".join(out)
-
-
 class PresetError(ValueError):
   """A spec that names an unknown block, two blocks of one kind, or no environment."""
 
@@ -264,10 +239,8 @@ def parse(spec: str) -> dict[str, Block]:
                       f"e.g. 'takecover,cpu,ppo_stack'. Known blocks: {known_blocks()}")
   unknown = [s for s in items if s not in BLOCKS]
   if unknown:
-    hints = [f"{s!r} is '{legacy_spec(s)}'" for s in unknown if legacy_spec(s)]
-    hint = f" (old config names are written with commas now: {'; '.join(hints)})" if hints else ""
-    raise UnknownBlockError(f"unknown preset block(s) {', '.join(map(repr, unknown))} in {spec!r}{hint}; "
-                      f"known blocks: {known_blocks()}")
+    raise UnknownBlockError(f"unknown preset block(s) {', '.join(map(repr, unknown))} in {spec!r}; "
+                            f"known blocks: {known_blocks()}")
   by_kind: dict[str, list[Block]] = {k: [] for k in KINDS}
   for s in items:
     by_kind[BLOCKS[s].kind].append(BLOCKS[s])
@@ -293,7 +266,7 @@ def parse(spec: str) -> dict[str, Block]:
   return chosen
 
 
-def get_config(spec: str = "takecover") -> ml_collections.ConfigDict:
+def get_config(spec: str = DEFAULT_SPEC) -> ml_collections.ConfigDict:
   """The validated config of a preset spec such as 'takecover,cpu,ppo_stack' (module docstring)."""
   chosen = parse(spec)
   c = config_lib.default_config()
@@ -316,6 +289,7 @@ class ConfigNotFoundError(ConfigError, FileNotFoundError):
   """`load_config_file` was given no existing file and no preset: a missing path, or an unknown name."""
 
 
+
 def _load_file(path, args) -> ml_collections.ConfigDict:
   import importlib.util
 
@@ -328,16 +302,13 @@ def _load_file(path, args) -> ml_collections.ConfigDict:
 
 
 def load_config_file(name_or_path) -> ml_collections.ConfigDict:
-  """The validated config that `name_or_path` names; every form a `--config` flag has taken:
+  """The validated config that `name_or_path` names:
 
   * a path to a .py file with `get_config()`; `path.py:arg` calls `get_config(arg)`, as
     ml_collections' config_flags does: 'configs/experiment.py:takecover,cpu,ppo_stack';
-  * a preset spec (`lfa_jax.presets`): 'takecover', 'takecover,cpu', 'smoke,sac_stack';
-  * an old config file name, as a name or as a path in a folder named `configs` that no
-    longer exists: 'takecover_cpu' and 'configs/takecover_cpu.py' are 'takecover,cpu',
-    'configs/takecover_ppo_stack_cpu.py' is 'takecover,ppo_stack,cpu' (`legacy_spec`:
-    the name's blocks joined by '_'). 'configs/experiment.py:<spec>' is `<spec>` when that
-    file is not there (run from outside the checkout, or an installed package).
+    'configs/experiment.py[:<spec>]' is `get_config(<spec>)` (default 'takecover') also where
+    that file is not there (run from outside the checkout, or an installed package);
+  * a preset spec (`lfa_jax.presets`): 'takecover', 'takecover,cpu', 'smoke,sac_stack'.
 
   An existing file always wins over a preset. A missing file or an unknown name raises
   ConfigNotFoundError (both a FileNotFoundError and a ValueError) listing the preset
@@ -350,17 +321,14 @@ def load_config_file(name_or_path) -> ml_collections.ConfigDict:
     path = pathlib.Path(head)
     if path.exists():
       return _load_file(path, (arg,) if colon else ())
-    legacy = legacy_spec(path.stem) if path.parent.name == "configs" else None
-    if legacy is not None and path.stem == "experiment":
-      return get_config(arg if colon else legacy)
-    if legacy is None or colon:
-      raise ConfigNotFoundError(f"config file {path} does not exist; {known}{known_blocks()}")
-    return get_config(legacy)
+    if path.name == EXPERIMENT_FILE and path.parent.name == "configs":
+      return get_config(arg if colon else DEFAULT_SPEC)
+    raise ConfigNotFoundError(f"config file {path} does not exist; {known}{known_blocks()}")
   if colon:
     raise ConfigNotFoundError(f"{text!r}: only a .py config file takes a ':' argument "
                               f"(configs/experiment.py:takecover,cpu); a preset spec is written alone")
   try:
-    return get_config(legacy_spec(text) or text)
+    return get_config(text)
   except UnknownBlockError as e:
     if "," in text:  # meant as a spec: presets' message says which blocks are unknown
       raise ConfigNotFoundError(str(e)) from e
@@ -368,14 +336,14 @@ def load_config_file(name_or_path) -> ml_collections.ConfigDict:
 
 
 def config_flag(name: str = "config", default: Optional[str] = None,
-                help_string: str = "Experiment config: a preset spec (takecover,cpu,ppo_stack), "
-                                   "a config file (configs/experiment.py:takecover,cpu) or an old config name.",
+                help_string: str = "Experiment config: a preset spec (takecover,cpu,ppo_stack) "
+                                   "or a config file (configs/experiment.py:takecover,cpu).",
                 lock_config: bool = True, flag_values=None):
   """`config_flags.DEFINE_config_file`, but its value goes through `load_config_file`.
 
   Returns the absl FlagHolder; `.value` is the validated ConfigDict. Every form
-  `load_config_file` takes works (`--config takecover,cpu`, `--config configs/takecover_cpu.py`
-  after that file is gone, `--config configs/experiment.py:smoke,sac_stack`), and so do
+  `load_config_file` takes works (`--config takecover,cpu`,
+  `--config configs/experiment.py:smoke,sac_stack`), and so do
   config_flags' overrides, `--config.train.total_steps=50000`, applied after loading.
   """
   from ml_collections import config_flags

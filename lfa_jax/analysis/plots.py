@@ -6,8 +6,8 @@
   grid     frames | reconstructions | predicted next frames of one deterministic episode
   latents  2-D PCA of the encoder means, coloured by return-to-go
 
-`plot(kind, workdirs, out)` draws one of them. A workdir without the metrics a figure needs is a
-ValueError.
+`plot(kind, workdirs, out)` draws one of them; each workdir is a `lfa_jax.run.layout.Workdir` (or
+its path, opened once there). A workdir without the metrics a figure needs is a ValueError.
 """
 
 from __future__ import annotations
@@ -30,19 +30,13 @@ def _pyplot():
   return plt
 
 
-def seed_runs(workdirs) -> list[tuple[str, str | None]]:
-  """(workdir, seed) of every seed of every workdir (a seed of None: an older single-run workdir)."""
-  out = []
-  for wd in workdirs:
-    if layout.is_run(wd):
-      out.extend((str(wd), s) for s in layout.read_seeds(wd))
-    else:
-      out.append((str(wd), None))
-  return out
+def seed_runs(workdirs) -> list[tuple[layout.Workdir, int]]:
+  """(workdir, seed) of every seed of every workdir (`layout.Workdir`s, or paths to open)."""
+  return [(wd, s) for wd in map(layout.Workdir.of, workdirs) for s in wd.seeds]
 
 
 def _label(wd, seed, several: bool) -> str:
-  return f"{wd} seed {seed}" if seed is not None and several else str(wd)
+  return f"{wd} seed {seed}" if several and not wd.exported else str(wd)
 
 
 def curves(workdirs, out, key="eval/return_mean", title=None):
@@ -54,7 +48,7 @@ def curves(workdirs, out, key="eval/return_mean", title=None):
   fig, ax = plt.subplots(figsize=(7, 4.2))
   runs = seed_runs(workdirs)
   for wd, seed in runs:
-    recs = [r for r in layout.read_metrics(wd, seed) if key in r]
+    recs = [r for r in wd.read_metrics(seed) if key in r]
     if not recs:
       print(f"warning: no '{key}' in {_label(wd, seed, True)}", file=sys.stderr)
       continue
@@ -97,7 +91,7 @@ def rep(workdirs, out, title=None):
   runs = seed_runs(workdirs)
   for ax, key in zip(axes.flat, REP_KEYS):
     for wd, seed in runs:
-      recs = [r for r in layout.read_metrics(wd, seed) if key in r]
+      recs = [r for r in wd.read_metrics(seed) if key in r]
       if recs:
         found = True
         ax.plot([r["step"] for r in recs], [float(r[key]) for r in recs], marker="o", ms=3, lw=1,
@@ -118,8 +112,9 @@ def rep(workdirs, out, title=None):
   print(f"wrote {out}")
 
 
-def _rollout_frames(workdir, steps, seed):
-  """Observations, latents, reconstructions, predictions and rewards of one deterministic episode."""
+def rollout_frames(workdir, steps, seed):
+  """Observations, latents, reconstructions, predictions and rewards of one deterministic episode of the LFA
+  policy of `workdir` (a `layout.Workdir`)."""
   import jax
   from lfa_jax import envs as envs_lib
   from lfa_jax import agents
@@ -164,7 +159,7 @@ def _rollout_frames(workdir, steps, seed):
 def grid(workdir, out, columns=8, seed=12345):
   """Frames of one deterministic episode, their reconstructions and the predicted next frames, in 3 rows."""
   plt = _pyplot()
-  rec = _rollout_frames(workdir, 400, seed)
+  rec = rollout_frames(workdir, 400, seed)
   n = len(rec["obs"])
   idx = np.linspace(0, max(n - 2, 0), columns).astype(int)
   fig, axes = plt.subplots(3, columns, figsize=(1.6 * columns, 5.2))
@@ -191,7 +186,7 @@ def latents(workdirs, out, seeds=(101, 102, 103, 104), gamma=0.99):
   mus, colour = [], []
   for wd in workdirs:
     for s in seeds:
-      rec = _rollout_frames(wd, 1000, s)
+      rec = rollout_frames(wd, 1000, s)
       rewards = rec["reward"]
       togo = np.zeros(len(rewards))
       acc = 0.0
@@ -227,6 +222,7 @@ def plot(kind: str, workdirs, out, key: str = "eval/return_mean", title=None) ->
   missing = [str(wd) for wd in workdirs if not Path(wd).is_dir()]
   if missing:
     raise MissingPathError(f"{', '.join(missing)}: no such folder; pass training workdirs")
+  workdirs = [layout.Workdir.of(wd) for wd in workdirs]
   if kind == "curves":
     curves(workdirs, out, key, title)
   elif kind == "rep":

@@ -71,10 +71,6 @@ BASELINES = ("ppo_stack", "sac_stack")
 ENV_NAMES = {"takecover": "Take Cover", "carracing": "CarRacing", "defendline": "Defend Line", "toy": "Toy"}
 
 
-def _json(path: Path):
-  return json.loads(path.read_text()) if path.exists() else None
-
-
 def _evaluate():
   """lfa_jax.run.evaluate, which names the final-evaluation files (imported only when they are read)."""
   from lfa_jax.run import evaluate
@@ -95,16 +91,18 @@ def parse_returns(returns: Optional[str]) -> Optional[str]:
   return name
 
 
-def load_final_eval(workdir: Path, name: str, seeds: Sequence[int], total: int) -> tuple[dict, dict, dict]:
-  """(returns {seed: mean}, missing {seed: why}, source) of the seeds of `workdir/final_eval/<name>.json`.
+def load_final_eval(wd, name: str, seeds: Sequence[int], total: int) -> tuple[dict, dict, dict]:
+  """(returns {seed: mean}, missing {seed: why}, source) of the seeds of `<workdir>/final_eval/<name>.json`.
 
-  A missing file or seed raises FileNotFoundError / ValueError naming the bin/evaluate.py command
-  that writes it; a seed whose final params are before `total` env steps is missing (unfinished).
+  `wd`: a `layout.Workdir` (or its path). A missing file or seed raises FileNotFoundError / ValueError naming
+  the bin/evaluate.py command that writes it; a seed whose final params are before `total` env steps is missing
+  (unfinished).
   """
   ev = _evaluate()
+  wd = layout.Workdir.of(wd)
   policy, episodes, seed_set = ev.parse_final_eval_name(name)
-  path = workdir / ev.FINAL_EVAL_DIR / f"{name}.json"
-  command = ev.final_eval_command(workdir, policy, episodes, seed_set)
+  path = wd.final_eval_dir / f"{name}.json"
+  command = ev.final_eval_command(wd.path, policy, episodes, seed_set)
   if name != ev.final_eval_name(policy, episodes, seed_set):  # a name from before the dev set: write that file
     command += f" --out {path}"
   if not path.exists():
@@ -136,21 +134,22 @@ def load_final_eval(workdir: Path, name: str, seeds: Sequence[int], total: int) 
                            "path": str(path)}
 
 
-def load_variant(workdir: Path, seeds=None, returns: str = LAST_EVAL) -> dict:
+def load_variant(workdir, seeds=None, returns: str = LAST_EVAL) -> dict:
   """Final returns and curves of one variant's seeds; lists the missing ones and why.
 
-  `returns`: 'last_eval' (each seed's last KEY) or 'final_eval:<name>' (module docstring); the
-  curves are the in-training KEY either way.
+  `workdir`: the variant's run folder (a `layout.Workdir`, or its path). `returns`: 'last_eval'
+  (each seed's last KEY) or 'final_eval:<name>' (module docstring); the curves are the
+  in-training KEY either way.
   """
   name = parse_returns(returns)
-  config = _json(workdir / "config.json") or {}
-  summary = _json(workdir / "summary.json") or {}
-  seeds_file = _json(workdir / "seeds.json") or {}
-  expected = [int(s) for s in (seeds if seeds is not None else seeds_file.get("seeds", summary.get("seeds", [])))]
-  total = int(summary.get("total_steps") or config.get("train", {}).get("total_steps", 0))
+  wd = layout.Workdir.of(workdir)
+  config = wd.config
+  summary = wd.summary() or {}
+  expected = [int(s) for s in (seeds if seeds is not None else wd.seeds)]
+  total = int(summary.get("total_steps") or config.train.total_steps)
   finals, curves, missing = {}, {}, {}
   for s in expected:
-    recs = [r for r in layout.read_metrics(workdir, s) if KEY in r]
+    recs = [r for r in wd.read_metrics(s) if KEY in r]
     if name is not None:  # the returns are the final evaluation's; the curves, where there are some, the log's
       if recs:
         curves[s] = (np.array([r["step"] for r in recs]), np.array([float(r[KEY]) for r in recs]))
@@ -165,44 +164,42 @@ def load_variant(workdir: Path, seeds=None, returns: str = LAST_EVAL) -> dict:
     curves[s] = (np.array([r["step"] for r in recs]), np.array([float(r[KEY]) for r in recs]))
   source = None
   if name is not None:
-    finals, missing, source = load_final_eval(workdir, name, expected, total)
+    finals, missing, source = load_final_eval(wd, name, expected, total)
     curves = {s: c for s, c in curves.items() if s in finals}
-  return {"name": workdir.name, "env_name": config.get("env_name"), "expected": expected, "finals": finals,
+  return {"name": wd.path.name, "env_name": config.env_name, "expected": expected, "finals": finals,
           "curves": curves, "missing": missing, "wall_s": summary.get("wall_s"), "total_steps": total,
           "seed_exec": summary.get("seed_exec"), "backend": summary.get("backend"),
-          "eval_episodes": config.get("eval", {}).get("episodes"),
+          "eval_episodes": config.eval.episodes,
           "returns": LAST_EVAL if name is None else f"{FINAL_EVAL}:{name}", "final_eval": source,
-          "runs": seed_runs(workdir, expected, summary, config)}
+          "runs": seed_runs(wd, expected, summary)}
 
 
-def seed_runs(workdir: Path, seeds, summary: dict, config: dict) -> list[dict]:
+def seed_runs(wd: layout.Workdir, seeds, summary: dict) -> list[dict]:
   """Per seed: the wall clock of the run that trained it, the machines it ran on, and its compute dtype.
 
   A merged run (bin/merge.py) lists its pieces under summary['merged_from']; a seed's wall clock is
   its piece's, which `shared_with` names when that piece trained other seeds in the same process.
-  The machines are those its piece started on (summary 'starts'), else its config's log.machine.
+  The machines are those its piece started on (summary 'starts'), else its seed_<s>/config.json's log.machine.
   """
   pieces = summary.get("merged_from") or [{"seeds": summary.get("seeds", seeds), "wall_s": summary.get("wall_s"),
                                            "starts": summary.get("starts", [])}]
   out = []
   for s in seeds:
     piece = next((p for p in pieces if s in [int(x) for x in p.get("seeds", [])]), {})
-    seed_config = _json(layout.seed_dir(workdir, s) / "config.json") or config
+    seed_config = wd.saved_seed_config(s)
     machines = list(dict.fromkeys(start["machine"] for start in piece.get("starts", []) if start.get("machine")))
-    if not machines and seed_config.get("log", {}).get("machine"):
-      machines = [seed_config["log"]["machine"]]
+    if not machines and seed_config.log.machine:
+      machines = [seed_config.log.machine]
     out.append({"seed": int(s), "wall_s": piece.get("wall_s"),
                 "shared_with": [int(x) for x in piece.get("seeds", []) if int(x) != s],
-                "machines": machines, "compute_dtype": seed_config.get("net", {}).get("compute_dtype")})
+                "machines": machines, "compute_dtype": seed_config.net.compute_dtype})
   return out
 
 
-def run_variant_name(workdir: Path) -> str:
-  """The row name of a run folder read as one variant: its summary's variant (joint, nodp, ..., or a baseline's algo)."""
-  summary = _json(workdir / layout.SUMMARY_FILE) or {}
-  config = _json(workdir / "config.json") or {}
-  algo = summary.get("algo") or config.get("algo") or "lfa"
-  return summary.get("variant") or (config.get("variant") or REFERENCE if algo == "lfa" else algo)
+def run_variant_name(workdir) -> str:
+  """The row name of a run folder read as one variant: LFA's variant (joint, nodp, ...), or a baseline's algo."""
+  wd = layout.Workdir.of(workdir)
+  return wd.config.variant if wd.algo == "lfa" else wd.algo
 
 
 _EXTRA_ROW = re.compile(r"(?P<variant>[^:=]+):(?P<name>[^:=]+)(?:=(?P<label>.+))?")
@@ -225,13 +222,14 @@ def parse_extra_rows(specs: Optional[Sequence[str]]) -> list[tuple[str, str, str
   return rows
 
 
-def load_extra_row(root: Path, row: str, variant: str, seeds=None, folder: Optional[Path] = None) -> dict:
+def load_extra_row(root: Path, row: str, variant: str, seeds=None, folder=None) -> dict:
   """An extra row: the final evaluation `row` ('<variant>:<name>') of the variant's seeds, without curves.
 
-  `folder`: the variant's run folder (default `root/variant`; `root` itself when it is one run).
+  `folder`: the variant's run folder, a `layout.Workdir` or its path (default `root/variant`; `root` itself when
+  it is one run).
   """
   folder = root / variant if folder is None else folder
-  if not folder.is_dir():
+  if not Path(folder).is_dir():
     raise UsageError(f"--extra_rows {row}: no variant folder {folder}")
   v = load_variant(folder, seeds, f"{FINAL_EVAL}:{row.split(':', 1)[1]}")
   return dict(v, name=row, curves={}, wall_s=None, extra=variant)
@@ -490,7 +488,8 @@ def write_report(roots: Sequence, out=None, variants: Optional[Sequence[str]] = 
                      f"{', '.join(str(r) for r, s in zip(roots, single) if s)} are runs, the others not")
   for root in map(Path, roots):
     if layout.is_run(root):  # one run folder (a merged multi-seed run, say): one variant, named by the run
-      folders = {run_variant_name(root): root}
+      wd = layout.Workdir.open(root)
+      folders = {run_variant_name(wd): wd}
       if variants and set(variants) != set(folders):
         raise UsageError(f"{root} is one run, variant {next(iter(folders))}; --variants {','.join(variants)} "
                          f"picks among an ablation folder's variants")
@@ -499,7 +498,7 @@ def write_report(roots: Sequence, out=None, variants: Optional[Sequence[str]] = 
                                                      if (d / "seeds.json").exists()) if root.exists() else []
       if not names:
         raise UsageError(f"no variant folders (with seeds.json) in {root}")
-      folders = {n: root / n for n in names}
+      folders = {n: layout.Workdir.open(root / n) for n in names}
     loaded = {n: load_variant(folder, seeds, returns) for n, folder in folders.items()}
     loaded.update({row: load_extra_row(root, row, variant, seeds, folders.get(variant))
                    for row, variant, _ in extra})

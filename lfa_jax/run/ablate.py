@@ -52,7 +52,7 @@ def parse_variants(names) -> list[str]:
 
 def variant_config(base, variant: str):
   """The config of one row: an LFA variant of `base`, or a baseline on `base`'s experiment."""
-  if base.get("algo", "lfa") != "lfa":
+  if base.algo != "lfa":
     raise UsageError(f"--config must be an LFA experiment (algo 'lfa'), got algo {base.algo!r}; baselines are "
                      f"variants here: --variants ppo_stack,sac_stack with the LFA config they compare against")
   if variant in config_lib.BASELINES:
@@ -66,7 +66,7 @@ def variant_config(base, variant: str):
 def train_variant(make_agent, config, variant: str, seeds, workdir: Path, progress: bool, seed_exec,
                   stop_after: Optional[str] = None) -> dict:
   # A baseline has one stage: stop_after names LFA's stages and leaves a baseline to run on.
-  stop = stop_after if config.get("algo", "lfa") == "lfa" else None
+  stop = stop_after if config.algo == "lfa" else None
   return loop.train(make_agent, config, str(workdir), seeds, progress=progress, seed_exec=seed_exec, stop_after=stop)
 
 
@@ -75,8 +75,7 @@ def finished(workdir: Path, config) -> bool:
   s = layout.read_summary(workdir)
   if s is None:
     return False
-  # Older folders' summaries say "joint" (LFA) or nothing (baselines) where this loop says "done".
-  return s.get("stage", loop.DONE) in (loop.DONE, "joint") and int(s.get("env_steps", 0)) >= int(config.train.total_steps)
+  return s["stage"] == loop.DONE and int(s["env_steps"]) >= int(config.train.total_steps)
 
 
 def run(make_agent, base, variants: Sequence[str], seeds: Sequence, workdir, progress: bool = True,
@@ -149,7 +148,7 @@ def run_grid(make_agent, configs: dict, seeds: list, root: Path, record: dict, o
       print(f"{variant}: finished earlier ({folder / layout.SUMMARY_FILE}); skipping")
       record["results"][variant] = json.loads((folder / layout.SUMMARY_FILE).read_text())
       continue
-    stop = stop_after if config.get("algo", "lfa") == "lfa" else None  # a baseline has no such stage
+    stop = stop_after if config.algo == "lfa" else None  # a baseline has no such stage
     runs.append(grid.plan_run(variant, config, seeds, folder, options.group_seeds, seed_exec, stop))
   root.mkdir(parents=True, exist_ok=True)
   ckpt_lib.write_json_atomic(record_path, record, default=str)

@@ -1,11 +1,10 @@
 """Checkpoints through orbax, with the config that rebuilds the networks beside them.
 
-A workdir holds:
+A workdir holds (the rest of its layout: `lfa_jax.run.layout`):
 
     config.json          the resolved experiment config (written once, checked on resume)
     checkpoints/<step>/  orbax checkpoints: the train state, host-side counters (JSON)
                          and, optionally, the replay buffer
-    metrics.jsonl        one JSON object a line (see `lfa_jax.run.metrics`)
 
 orbax writes each checkpoint into a temporary folder and renames it when complete,
 so an interrupted or failed write (kill -9, disk full) never becomes the latest
@@ -98,13 +97,9 @@ def disk_full_error(workdir, what: str, need: Optional[int] = None, resume_from:
                   f"lower log.keep), then run the same command to resume{since}")
 
 
-# Workdirs written before `algo` existed hold LFA runs.
-DEFAULT_ALGO = "lfa"
-
-
 def saved_algo(saved: Mapping[str, Any]) -> str:
   """The algorithm a saved config (or a checkpoint's host dict) belongs to."""
-  return str(saved.get("algo", DEFAULT_ALGO))
+  return str(saved["algo"])
 
 
 def check_algo(saved: Mapping[str, Any], expected: str, where: Any = "") -> None:
@@ -133,21 +128,15 @@ def config_to_dict(config) -> dict:
 
 def has_checkpoint(workdir: str | os.PathLike) -> bool:
   """Whether `workdir` holds a finished checkpoint: a step folder (not one of orbax's temporary ones) under
-  `checkpoints/`, or under `seed_<s>/checkpoints/` (the seed folders of a baseline's bin/ablate.py folder)."""
-  dirs = [Path(workdir) / CHECKPOINT_DIR, *Path(workdir).glob(f"seed_*/{CHECKPOINT_DIR}")]
-  return any(d.is_dir() and any(p.name.isdigit() and p.is_dir() for p in d.iterdir()) for d in dirs)
+  `checkpoints/`."""
+  d = Path(workdir) / CHECKPOINT_DIR
+  return d.is_dir() and any(p.name.isdigit() and p.is_dir() for p in d.iterdir())
 
 
-def config_changes(old: Mapping[str, Any], config) -> dict:
-  """{field: (value in the saved config dict `old`, value in `config`)} of every field that differs.
-
-  A field added to the default config after `old` was written differs only off its default.
-  """
-  new = json.loads(json.dumps(config_to_dict(config), default=list))
-  a, b = _flatten(old), _flatten(new)
-  defaults = _flatten(json.loads(json.dumps(config_lib.default_config().to_dict(), default=list)))
-  return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b))
-          if a.get(k) != b.get(k) and not (k not in a and k in defaults and b.get(k) == defaults[k])}
+def config_changes(old, config) -> dict:
+  """{field: (value in `old`, value in `config`)} of every field that differs; both hold every field."""
+  a, b = (_flatten(json.loads(json.dumps(config_to_dict(c), default=list))) for c in (old, config))
+  return {k: (a[k], b[k]) for k in sorted(a) if a[k] != b[k]}
 
 
 def check_config(workdir: str | os.PathLike, config) -> None:
@@ -159,8 +148,8 @@ def check_config(workdir: str | os.PathLike, config) -> None:
   path = Path(workdir) / CONFIG_FILE
   if not path.exists() or not has_checkpoint(workdir):
     return
-  old = load_config_dict(workdir)
-  check_algo(old, config.get("algo", DEFAULT_ALGO), workdir)
+  old = load_config(workdir)
+  check_algo(old, config.algo, workdir)
   diff = {k: v for k, v in config_changes(old, config).items() if k not in RESUMABLE_CHANGES}
   if diff:
     details = "; ".join(f"{k}: {a!r} in the workdir, {b!r} now" for k, (a, b) in diff.items())
@@ -218,26 +207,8 @@ def load_config_dict(workdir: str | os.PathLike) -> dict:
 
 
 def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
-  """The saved config as a ConfigDict, lists turned back into tuples.
-
-  Fields added to the default config after the workdir was written take their default
-  values, which keep the behaviour the run had (so older workdirs load for evaluation).
-  """
-  def to_tuples(d):
-    return {k: to_tuples(v) if isinstance(v, dict) else (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-
-  def merged(default, saved):
-    out = dict(default)
-    for k, v in saved.items():
-      out[k] = merged(default[k], v) if isinstance(v, dict) and isinstance(default.get(k), dict) else v
-    return out
-  saved = load_config_dict(workdir)
-  config = merged(config_lib.default_config().to_dict(), saved)
-  for key, value in config_lib.LEGACY_VALUES.items():
-    group, field = key.split(".")
-    if field not in saved.get(group, {}):
-      config[group][field] = value
-  return ml_collections.ConfigDict(to_tuples(config))
+  """The saved config as a validated ConfigDict (`lfa_jax.config.from_saved`: every key present, no other)."""
+  return config_lib.from_saved(load_config_dict(workdir), Path(workdir) / CONFIG_FILE)
 
 
 def _leaves(tree) -> list:

@@ -38,14 +38,11 @@ from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax.run import evaluation
 from lfa_jax.run import export
 from lfa_jax.run import layout
-from lfa_jax.run import seeds as seeds_lib
 
 SEED_SETS = evaluation.SEED_SETS
 # What bin/evaluate.py evaluates on unless told otherwise: the tuning episodes, never the fresh 'report' ones.
 DEFAULT_SEED_SET = "dev"
 POLICIES = (*export.POLICIES, "random")
-# Per-seed final evaluations of a workdir: <workdir>/final_eval/<name>.json, one file per policy, episodes and seed set.
-FINAL_EVAL_DIR = layout.FINAL_EVAL_DIR
 _FINAL_EVAL_NAME = re.compile(r"(?P<policy>[a-z]+)_(?P<episodes>[0-9]+)(?:_(?P<seed_set>[a-z]+))?")
 
 
@@ -70,33 +67,13 @@ def seed_text(summary: dict) -> str:
   return f"{summary['seed_set']} seeds {span}{note}"
 
 
-def saved_algo(workdir) -> str:
-  """The algorithm of the workdir's config.json (LFA's when it cannot be read: loading then says what is wrong)."""
-  try:
-    return ckpt_lib.saved_algo(ckpt_lib.load_config_dict(workdir))
-  except ckpt_lib.CheckpointError:
-    return ckpt_lib.DEFAULT_ALGO
+def load_agent(agents, workdir, step: Optional[int] = None, seed_index: Optional[int] = None) -> export.LoadedPolicy:
+  """The policy of a workdir (any algorithm), or of seed `seed_index` of a multi-seed one (which needs it).
 
-
-def _seed_index(workdir, seed_index: Optional[int]) -> int:
-  """The seed position to load: required for a workdir of several seeds, 0 (its only seed) otherwise."""
-  seeds = layout.read_seeds(workdir) if (Path(workdir) / ckpt_lib.CONFIG_FILE).exists() else [None]
-  if seed_index is None:
-    if len(seeds) > 1:
-      raise export.CheckpointError(f"{workdir} is a multi-seed workdir (seeds {seeds}): pass --seed_index i")
-    return 0
-  return seed_index
-
-
-def load_agent(agents, workdir, step: Optional[int] = None, seed_index: Optional[int] = None) -> export.Agent:
-  """The agent of a workdir (any algorithm), or of seed `seed_index` of a multi-seed one (which needs it).
-
-  `agents`: the `lfa_jax.agents` package, passed in by the entry point.
+  `workdir`: a `layout.Workdir` (or its path). `agents`: the `lfa_jax.agents` package, passed in by the entry point.
   """
-  algo = saved_algo(workdir)
-  if seed_index is None and (Path(workdir) / export.PARAMS_DIR).exists():
-    return export.load_agent(agents, workdir, step=step, algo=algo)
-  return export.load_agent(agents, workdir, step=step, seed_index=_seed_index(workdir, seed_index), algo=algo)
+  wd = layout.Workdir.of(workdir)
+  return export.load_agent(agents, wd, step=step, seed_index=wd.only_index(seed_index), algo=wd.algo)
 
 
 def evaluate_seed(agents, workdir, seeds: Optional[Sequence[int]] = None, episodes: int = 10,
@@ -107,10 +84,11 @@ def evaluate_seed(agents, workdir, seeds: Optional[Sequence[int]] = None, episod
   Any algorithm: its module (`agents.module(algo)`) says what it can evaluate (LFA: 'greedy' or
   'sample', a video; a baseline: 'greedy', no video) and runs the episodes. Without `seeds`,
   `episodes` seeds of `seed_set` (one of `SEED_SETS`); the summary's seed_set is 'explicit'
-  when `seeds` are given. Prints nothing.
+  when `seeds` are given. `workdir`: a `layout.Workdir` (or its path). Prints nothing.
   """
-  agents.module(saved_algo(workdir)).check_evaluation(policy, video)  # before loading: the argument is wrong
-  agent = load_agent(agents, workdir, step, seed_index)
+  wd = layout.Workdir.of(workdir)
+  agents.module(wd.algo).check_evaluation(policy, video)  # before loading: the argument is wrong
+  agent = load_agent(agents, wd, step, seed_index)
   if seeds is None:
     seeds = agent.eval_seeds(episodes, seed_set)
   else:
@@ -118,22 +96,9 @@ def evaluate_seed(agents, workdir, seeds: Optional[Sequence[int]] = None, episod
   return agent.evaluate(seeds, max_steps=max_steps, video=video, seed_set=seed_set, policy=policy)
 
 
-def evaluate_workdir(agents, workdir: str, step: Optional[int] = None, episodes: int = 10,
-                     seeds: Optional[Sequence[int]] = None, seed_set: str = DEFAULT_SEED_SET, policy: str = "greedy",
-                     out: Optional[str] = None, video: Optional[str] = None, max_steps: int = 100_000,
-                     seed_index: Optional[int] = None, all_seeds: bool = False) -> dict:
-  """Evaluates the agent saved in `workdir` (module docstring), prints one line and writes `out` as JSON.
-
-  `step`: the checkpoint (default: the best by eval return, else the latest). `seeds`: explicit
-  episode seeds, overriding `episodes` and `seed_set`. `policy`: 'greedy' (the mode), 'sample', or
-  'random' (a uniformly random policy on the same env and seeds: the floor to read the agent against).
-  `video`: an mp4 of episode 0 (frame | reconstruction | predicted next frame; LFA only).
-  `all_seeds`: every seed's final params instead (`evaluate_all_seeds`, which writes its file there
-  or to `out`); it takes none of `step`, `seed_index`, `video`, `seeds`.
-  `agents`: the `lfa_jax.agents` package (bin/evaluate.py passes it).
-  Returns the summary; a mistake in the arguments or an unusable workdir raises ValueError or
-  CheckpointError.
-  """
+def check_arguments(episodes: int, max_steps: int, seeds: Optional[Sequence[int]], seed_set: str, all_seeds: bool,
+                    step: Optional[int], seed_index: Optional[int], video: Optional[str]) -> None:
+  """Raises UsageError for a request of `evaluate_workdir` that no workdir can satisfy (checked before one is opened)."""
   check_request(episodes, max_steps, seeds)
   if seed_set not in SEED_SETS:
     raise UsageError(f"--seed_set must be one of {SEED_SETS}, got {seed_set!r}")
@@ -145,13 +110,35 @@ def evaluate_workdir(agents, workdir: str, step: Optional[int] = None, episodes:
                        f"workdir with its final params (the latest checkpoint), each on its own --episodes episode "
                        f"seeds of --seed_set, and writes no video. Drop {', '.join(clash)}, or drop --all_seeds to "
                        f"evaluate one seed (--seed_index i).")
+
+
+def evaluate_workdir(agents, workdir, step: Optional[int] = None, episodes: int = 10,
+                     seeds: Optional[Sequence[int]] = None, seed_set: str = DEFAULT_SEED_SET, policy: str = "greedy",
+                     out: Optional[str] = None, video: Optional[str] = None, max_steps: int = 100_000,
+                     seed_index: Optional[int] = None, all_seeds: bool = False) -> dict:
+  """Evaluates the agent saved in `workdir` (module docstring), prints one line and writes `out` as JSON.
+
+  `step`: the checkpoint (default: the best by eval return, else the latest). `seeds`: explicit
+  episode seeds, overriding `episodes` and `seed_set`. `policy`: 'greedy' (the mode), 'sample', or
+  'random' (a uniformly random policy on the same env and seeds: the floor to read the agent against).
+  `video`: an mp4 of episode 0 (frame | reconstruction | predicted next frame; LFA only).
+  `all_seeds`: every seed's final params instead (`evaluate_all_seeds`, which writes its file there
+  or to `out`); it takes none of `step`, `seed_index`, `video`, `seeds`.
+  `workdir`: a `layout.Workdir` (bin/evaluate.py opens it once), or its path.
+  `agents`: the `lfa_jax.agents` package (bin/evaluate.py passes it).
+  Returns the summary; a mistake in the arguments or an unusable workdir raises ValueError or
+  CheckpointError.
+  """
+  check_arguments(episodes, max_steps, seeds, seed_set, all_seeds, step, seed_index, video)
+  if all_seeds:
     return evaluate_all_seeds(agents, workdir, episodes, policy, seed_set, max_steps, out)
   seeds = list(seeds) if seeds else None
+  wd = layout.Workdir.of(workdir)
   if policy == "random":
-    summary = evaluate_random(workdir, episodes, seeds, seed_set, max_steps, seed_index)
+    summary = evaluate_random(wd, episodes, seeds, seed_set, max_steps, seed_index)
   else:
-    summary = evaluate_seed(agents, workdir, seeds, episodes, step, max_steps, seed_set, seed_index, policy, video)
-    label = agents.module(saved_algo(workdir)).summary_label(summary)  # 'greedy policy', or a baseline's algo
+    summary = evaluate_seed(agents, wd, seeds, episodes, step, max_steps, seed_set, seed_index, policy, video)
+    label = agents.module(wd.algo).summary_label(summary)  # 'greedy policy', or a baseline's algo
     print(f"{summary['env']} ({label}): return {summary['mean']:.1f} +- {summary['std']:.1f} over "
           f"{summary['episodes']} episodes (min {summary['min']:.1f}, max {summary['max']:.1f}; "
           f"source {summary['source']}; {seed_text(summary)})")
@@ -167,11 +154,10 @@ def evaluate_random(workdir, episodes: int = 10, seeds: Optional[Sequence[int]] 
   """A uniformly random policy on the env and evaluation seeds of a workdir's run (no params are loaded).
 
   The episode seeds are those the agent of that seed is evaluated on (`episodes` of `seed_set`,
-  from the seed's config); `echo`: print the one-line summary.
+  from the seed's config); `echo`: print the one-line summary. `workdir`: a `layout.Workdir` (or its path).
   """
-  config = ckpt_lib.load_config(workdir)
-  if (Path(workdir) / layout.SEEDS_FILE).exists():
-    config = seeds_lib.seed_config(config, layout.seed_index(workdir, _seed_index(workdir, seed_index)))
+  wd = layout.Workdir.of(workdir)
+  config = wd.seed_config(wd.seed_at(wd.only_index(seed_index)))
   used_set = "explicit" if seeds else seed_set
   seeds = seeds or evaluation.env_seeds(config, seed_set, episodes)
   policy = evaluation.RandomPolicy(nets.ActionSpec.from_space(envs_lib.action_space_of(config)), seed=seeds[0])
@@ -214,7 +200,7 @@ def parse_final_eval_name(name: str) -> tuple[str, int, str]:
 
 def final_eval_path(workdir, policy: str, episodes: int, seed_set: str = DEFAULT_SEED_SET) -> Path:
   """<workdir>/final_eval/<policy>_<episodes>_<set>.json: where `evaluate_all_seeds` writes by default."""
-  return Path(workdir) / FINAL_EVAL_DIR / f"{final_eval_name(policy, episodes, seed_set)}.json"
+  return Path(workdir) / layout.FINAL_EVAL_DIR / f"{final_eval_name(policy, episodes, seed_set)}.json"
 
 
 def final_eval_command(workdir, policy: str, episodes: int, seed_set: str = DEFAULT_SEED_SET) -> str:
@@ -223,13 +209,12 @@ def final_eval_command(workdir, policy: str, episodes: int, seed_set: str = DEFA
           f"--seed_set {seed_set}")
 
 
-def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
+def final_checkpoint(wd: layout.Workdir, seed: int) -> tuple[int, int]:
   """(number, env steps) of the latest finished checkpoint holding `seed`: its final params, not the best."""
-  record = layout.packed_params_record(workdir, seed)
+  record = wd.params_record(seed)
   if record is not None:  # a params-only pack: the checkpoint its params came from
     return int(record["checkpoint_step"]), int(record["env_steps"])
-  root, _ = layout.checkpoint_root(workdir, seed)
-  checkpointer = ckpt_lib.Checkpointer(root, create=False)
+  checkpointer = ckpt_lib.Checkpointer(wd.path, create=False)
   try:
     step = checkpointer.latest_step()
     if step is None:
@@ -240,13 +225,9 @@ def _final_checkpoint(workdir, seed: int) -> tuple[int, int]:
   return int(step), int(host["env_steps"])
 
 
-def _episode_seeds(workdir, seed: int, seed_set: str, episodes: int) -> list[int]:
+def episode_seeds(wd: layout.Workdir, seed: int, seed_set: str, episodes: int) -> list[int]:
   """The evaluation seeds of training seed `seed` (those every policy of it is evaluated on)."""
-  try:
-    root, _ = layout.checkpoint_root(workdir, seed)
-  except ckpt_lib.CheckpointError:  # a random policy needs no checkpoint
-    root = Path(workdir)
-  return evaluation.env_seeds(seeds_lib.seed_config(ckpt_lib.load_config(root), seed), seed_set, episodes)
+  return evaluation.env_seeds(wd.seed_config(seed), seed_set, episodes)
 
 
 def _earlier_results(path: Path, head: dict) -> dict:
@@ -290,17 +271,17 @@ def evaluate_all_seeds(agents, workdir, episodes: int = 100, policy: str = "gree
     raise UsageError(f"--seed_set must be one of {SEED_SETS}, got {seed_set!r}")
   if policy not in POLICIES:
     raise UsageError(f"--policy must be one of {POLICIES}, got {policy!r}")
-  if not Path(workdir).exists():
+  if not isinstance(workdir, layout.Workdir) and not Path(workdir).exists():
     raise MissingPathError(f"{workdir} does not exist; pass a training workdir")
-  config = ckpt_lib.load_config_dict(workdir)
-  algo = ckpt_lib.saved_algo(config)
+  wd = layout.Workdir.of(workdir)
+  algo = wd.algo
   if policy != "random" and policy not in agents.module(algo).EVAL_POLICIES:
     raise UsageError("--policy sample is for LFA agents; the baselines evaluate their greedy policy (or random)")
-  seeds = layout.read_seeds(workdir)
-  path = Path(out) if out else final_eval_path(workdir, policy, episodes, seed_set)
+  seeds = wd.seeds
+  path = Path(out) if out else final_eval_path(wd, policy, episodes, seed_set)
   head = {"policy": policy, "episodes": int(episodes), "seed_set": seed_set,
           "seed_set_version": evaluation.SEED_SET_VERSION, "max_steps": int(max_steps),
-          "env": config.get("env_name"), "algo": algo, "workdir": str(workdir), "seeds": seeds,
+          "env": wd.config.env_name, "algo": algo, "workdir": str(wd.path), "seeds": seeds,
           "checkpoint": "none (random policy)" if policy == "random" else "latest (final params, not the best)"}
   earlier = _earlier_results(path, head) if path.exists() else {}
   results = {}
@@ -311,21 +292,21 @@ def evaluate_all_seeds(agents, workdir, episodes: int = 100, policy: str = "gree
     return doc
 
   for index, seed in enumerate(seeds):
-    step, env_steps = (None, None) if policy == "random" else _final_checkpoint(workdir, seed)
-    episode_seeds = _episode_seeds(workdir, seed, seed_set, episodes)
+    step, env_steps = (None, None) if policy == "random" else final_checkpoint(wd, seed)
+    seeds_of_seed = episode_seeds(wd, seed, seed_set, episodes)
     kept = earlier.get(str(seed))
     if (kept and kept.get("checkpoint_step") == step and kept.get("env_steps") == env_steps
-        and kept.get("episode_seeds") == episode_seeds):
+        and kept.get("episode_seeds") == seeds_of_seed):
       results[str(seed)] = kept
       print(_seed_line(seed, kept, seed_set, f"; kept from {path}"), flush=True)
       continue
     if policy == "random":
-      summary = evaluate_random(workdir, episodes, None, seed_set, max_steps, index, echo=False)
+      summary = evaluate_random(wd, episodes, None, seed_set, max_steps, index, echo=False)
     else:
-      summary = evaluate_seed(agents, workdir, None, episodes, step, max_steps, seed_set, seed_index=index,
+      summary = evaluate_seed(agents, wd, None, episodes, step, max_steps, seed_set, seed_index=index,
                               policy=policy)
-    if summary["seeds"] != episode_seeds:  # the evaluators and _episode_seeds read the same config
-      raise RuntimeError(f"seed {seed}: evaluated on {summary['seeds'][:3]}..., expected {episode_seeds[:3]}...")
+    if summary["seeds"] != seeds_of_seed:  # the evaluators and episode_seeds read the same config
+      raise RuntimeError(f"seed {seed}: evaluated on {summary['seeds'][:3]}..., expected {seeds_of_seed[:3]}...")
     results[str(seed)] = {"checkpoint_step": step, "env_steps": env_steps, "source": summary["source"],
                           "episode_seeds": summary["seeds"], "returns": summary["returns"],
                           "mean": summary["mean"], "std": summary["std"]}

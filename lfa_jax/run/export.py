@@ -1,11 +1,12 @@
-"""Restoring a trained agent for evaluation, and exporting its params alone.
+"""Restoring a trained policy for evaluation, and exporting its params alone.
 
-`load_agent(agents, path)` accepts a training workdir (config.json + checkpoints/) or an
-exported folder (config.json + params/): everything needed to rebuild the networks
-is in the saved config. `export_params(agents, workdir, out)` writes the latter: the
-params without optimiser state, small enough to commit. `agents` is the `lfa_jax.agents`
-package (the entry points pass it in): its `module(algo)` builds the state to restore into
-and evaluates; this module imports no algorithm.
+`load_agent(agents, workdir)` accepts a training workdir (config.json + checkpoints/, or a
+params-only pack) or an exported folder (config.json + params/), as a `layout.Workdir` or
+its path: everything needed to rebuild the networks is in the saved config.
+`export_params(agents, workdir, out)` writes the latter: the params without optimiser
+state, small enough to commit. `agents` is the `lfa_jax.agents` package (the entry points
+pass it in): its `module(algo)` builds the state to restore into and evaluates; this module
+imports no algorithm.
 """
 
 from __future__ import annotations
@@ -20,21 +21,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from lfa_jax import config as config_lib
-from lfa_jax.errors import MissingPathError
 from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax.run import evaluation
 from lfa_jax.run import layout
 from lfa_jax.nets import networks as nets
-from lfa_jax.run.checkpoint import CheckpointError
 
-PARAMS_DIR = "params"
 # How an evaluation acts: on the policy's mode, or by sampling it (the values of eval.policy).
 POLICIES = config_lib.EVAL_POLICIES
 
 
 @dataclasses.dataclass
-class Agent:
-  """Saved params of one seed, with their config, where they came from, and their algorithm's module."""
+class LoadedPolicy:
+  """One seed's saved params loaded for acting: their config, where they came from, and their algorithm's module."""
   config: object
   params: nets.Params
   source: str
@@ -54,40 +52,28 @@ class Agent:
     return self.kind.evaluate_saved(self, seeds, max_steps=max_steps, video=video, seed_set=seed_set, policy=policy)
 
 
-def load_agent(agents, path: str | os.PathLike, step: Optional[int] = None, seed_index: int = 0,
-               algo: str = "lfa") -> Agent:
-  """The agent of algorithm `algo` in an exported folder (config.json + params/) or in a training workdir.
+def load_agent(agents, workdir, step: Optional[int] = None, seed_index: int = 0, algo: str = "lfa") -> LoadedPolicy:
+  """The policy of algorithm `algo` in `workdir` (a `layout.Workdir`, or the path of one to open).
 
   A workdir gives the seed at position `seed_index` of its seeds, from checkpoint `step`
-  (default: the best by evaluation return, else the latest); see `lfa_jax.run.layout`.
-  `agents`: the `lfa_jax.agents` package. A folder of another algorithm raises CheckpointError.
+  (default: the best by evaluation return, else the latest); an exported folder its one set
+  of params. `agents`: the `lfa_jax.agents` package. A folder of another algorithm raises
+  CheckpointError.
   """
-  path = Path(path)
-  if not path.exists():
-    raise MissingPathError(f"{path} does not exist; pass a training workdir or an exported params folder")
-  if (path / PARAMS_DIR).exists() and step is None:
-    config = ckpt_lib.load_config(path)
-    ckpt_lib.check_algo(config, algo, path)
-    target = agents.module(algo).build_state(config)
-    try:
-      params = ckpt_lib.restore_params(path / PARAMS_DIR, target.params)
-    except Exception as e:
-      raise CheckpointError(f"exported params in {path / PARAMS_DIR} are corrupt or do not match "
-                            f"{path / ckpt_lib.CONFIG_FILE} ({type(e).__name__}: {e})") from e
-    return Agent(config, params, str(path / PARAMS_DIR), agents.module(algo))
-  ckpt_lib.check_algo(ckpt_lib.load_config_dict(path), algo, path)
-  config, params, source = layout.load_params(agents, path, seed_index, step)
-  return Agent(config, params, source, agents.module(algo))
+  wd = layout.Workdir.of(workdir)
+  ckpt_lib.check_algo(wd.config, algo, wd.path)
+  config, params, source = layout.load_params(agents, wd, seed_index, step)
+  return LoadedPolicy(config, params, source, agents.module(algo))
 
 
-def export_params(agents, workdir: str | os.PathLike, out: str | os.PathLike, step: Optional[int] = None,
+def export_params(agents, workdir, out: str | os.PathLike, step: Optional[int] = None,
                   seed_index: int = 0) -> Path:
   """Writes out/config.json and out/params (params only) of one LFA seed from a workdir's checkpoint."""
-  agent = load_agent(agents, workdir, step, seed_index)
+  policy = load_agent(agents, workdir, step, seed_index)
   out = Path(out).absolute()
   out.mkdir(parents=True, exist_ok=True)
-  ckpt_lib.write_config(out, agent.config)
-  ckpt_lib.save_params(out / PARAMS_DIR, agent.params)
+  ckpt_lib.write_config(out, policy.config)
+  ckpt_lib.save_params(out / layout.PARAMS_DIR, policy.params)
   return out
 
 

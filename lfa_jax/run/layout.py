@@ -9,9 +9,9 @@
       seed_<s>/metrics.jsonl that seed's log
       summary.json           seeds, env steps, wall-clock, last / best evaluation per seed
 
-A run of one seed is S = 1. Workdirs written before this layout (a single run with
-metrics.jsonl and an unstacked checkpoint at the top) still load for evaluation and
-plotting through the functions here.
+A run of one seed is S = 1. A reader opens a folder once (`Workdir.open`): a run of this
+layout, or an exported folder (config.json and params/ of one seed). A folder of another
+layout, or a config.json of another version, is refused with a one-line error.
 """
 
 from __future__ import annotations
@@ -239,56 +239,155 @@ def seed_dir(workdir: str | os.PathLike, seed: int) -> Path:
 
 
 def is_run(workdir: str | os.PathLike) -> bool:
-  """A workdir in this layout (it has seeds.json)."""
+  """A training workdir of this layout (it has seeds.json), as opposed to an exported folder or anything else."""
   return (Path(workdir) / SEEDS_FILE).exists()
 
 
-def is_legacy_single(workdir: str | os.PathLike) -> bool:
-  """A single-run workdir of the older layout: metrics.jsonl at the top and no seeds.json."""
-  workdir = Path(workdir)
-  return not is_run(workdir) and (workdir / ckpt_lib.CONFIG_FILE).exists()
+def _read_seeds_file(path: Path) -> list[int]:
+  try:
+    seeds = json.loads(path.read_text())["seeds"]
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
+                                                           for s in seeds):
+      raise ValueError(seeds)
+  except (ValueError, KeyError, TypeError):
+    raise ckpt_lib.CheckpointError(
+        f"{path} must hold {{\"seeds\": [the run's integer seeds]}}, e.g. {{\"seeds\": [0, 42]}}; it holds "
+        f"{path.read_text()[:200]!r}. Restore it from the run it came from") from None
+  return seeds
 
 
-def read_seeds(workdir: str | os.PathLike) -> list[int]:
-  """The seeds of a run; an older single-run workdir has one, its config's seed."""
-  workdir = Path(workdir)
-  if is_run(workdir):
-    path = workdir / SEEDS_FILE
+class Workdir:
+  """A folder of saved agents, opened once: its validated config, its seeds and where its files lie.
+
+  Two layouts (the module docstring has the first):
+
+    a run        seeds.json, config.json, checkpoints/ (the state stacked over the seeds) or, packed
+                 params-only, each seed_<s>/params/ and params.json; seed_<s>/metrics.jsonl
+    an export    config.json and params/: one seed's params (`lfa_jax.run.export.export_params`), with
+                 the metrics.jsonl of the run it came from when there is one
+
+  `Workdir.open(path)` reads config.json (through `lfa_jax.config.from_saved`, which refuses a config
+  of another version in one line) and seeds.json once; evaluation, export, the planner, the reports
+  and the plots read everything else through the object.
+  """
+
+  def __init__(self, path: Path, config, seeds: list[int], exported: bool):
+    self.path, self.config, self.seeds, self.exported = Path(path), config, list(seeds), exported
+
+  @classmethod
+  def open(cls, path: str | os.PathLike) -> "Workdir":
+    path = Path(path)
+    if not path.is_dir():
+      raise MissingPathError(f"{path} does not exist; pass a training workdir or an exported params folder")
+    if is_run(path):
+      return cls(path, ckpt_lib.load_config(path), _read_seeds_file(path / SEEDS_FILE), exported=False)
+    if (path / PARAMS_DIR).is_dir() and (path / ckpt_lib.CONFIG_FILE).exists():
+      config = ckpt_lib.load_config(path)
+      return cls(path, config, [int(config.seed)], exported=True)
+    raise ckpt_lib.CheckpointError(
+        f"{path} is neither a training workdir (no {SEEDS_FILE}) nor an exported folder (no {ckpt_lib.CONFIG_FILE} "
+        f"beside {PARAMS_DIR}/): pass the folder bin/train.py, bin/pack.py or export_params wrote")
+
+  @classmethod
+  def of(cls, workdir) -> "Workdir":
+    """`workdir` itself when it is open already, else `Workdir.open(workdir)`."""
+    return workdir if isinstance(workdir, Workdir) else cls.open(workdir)
+
+  def __repr__(self) -> str:
+    return f"Workdir({str(self.path)!r}, seeds={self.seeds}{', exported' if self.exported else ''})"
+
+  def __str__(self) -> str:
+    return str(self.path)
+
+  def __fspath__(self) -> str:
+    return str(self.path)
+
+  @property
+  def algo(self) -> str:
+    return str(self.config.algo)
+
+  def seed_dir(self, seed: int) -> Path:
+    return seed_dir(self.path, seed)
+
+  def seed_config(self, seed: int):
+    """The config of seed `seed` alone (its `seed` field set)."""
+    return seeds_lib.seed_config(self.config, seed)
+
+  def saved_seed_config(self, seed: int):
+    """The seed_<s>/config.json of `seed` (read when asked: a merged run's pieces may have run at other compute
+    dtypes, on other machines); `seed_config(seed)` where there is none."""
+    if (self.seed_dir(seed) / ckpt_lib.CONFIG_FILE).exists():
+      return ckpt_lib.load_config(self.seed_dir(seed))
+    return self.seed_config(seed)
+
+  def seed_at(self, index: int) -> int:
+    """The seed at position `index` of the seeds, with a clear error when out of range."""
+    if not 0 <= index < len(self.seeds):
+      raise ckpt_lib.CheckpointError(f"--seed_index {index} is out of range: {self.path} holds seeds {self.seeds} "
+                                     f"(indices 0..{len(self.seeds) - 1})")
+    return self.seeds[index]
+
+  def only_index(self, index: Optional[int]) -> int:
+    """`index`, or 0 for a folder of one seed; a folder of several needs one (bin/evaluate.py --seed_index)."""
+    if index is None:
+      if len(self.seeds) > 1:
+        raise ckpt_lib.CheckpointError(f"{self.path} is a multi-seed workdir (seeds {self.seeds}): pass --seed_index i")
+      return 0
+    self.seed_at(index)
+    return index
+
+  def metrics_path(self, seed: Optional[int] = None) -> Path:
+    """The metrics.jsonl of one seed (default: the first); an exported folder's sits at its top."""
+    if self.exported:
+      return self.path / metrics_lib.METRICS_FILE
+    return self.seed_dir(self.seeds[0] if seed is None else seed) / metrics_lib.METRICS_FILE
+
+  def read_metrics(self, seed: Optional[int] = None) -> list[dict]:
+    return metrics_lib.read_metrics(self.metrics_path(seed))
+
+  def summary(self) -> Optional[dict]:
+    return read_summary(self.path)
+
+  @property
+  def checkpoint_dir(self) -> Path:
+    return self.path / ckpt_lib.CHECKPOINT_DIR
+
+  def params_dir(self, seed: int) -> Path:
+    """Where the params of `seed` lie without a checkpoint: an export's params/, a packed seed's seed_<s>/params/."""
+    return self.path / PARAMS_DIR if self.exported else self.seed_dir(seed) / PARAMS_DIR
+
+  def params_record(self, seed: int) -> Optional[dict]:
+    """The params.json of `seed` in a params-only pack (no checkpoints/), else None."""
+    path = self.seed_dir(seed) / PARAMS_RECORD
+    if self.exported or self.checkpoint_dir.exists() or not path.exists():
+      return None
     try:
-      seeds = json.loads(path.read_text())["seeds"]
-      if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
-                                                             for s in seeds):
-        raise ValueError(seeds)
-    except (ValueError, KeyError, TypeError):
-      raise ckpt_lib.CheckpointError(
-          f"{path} must hold {{\"seeds\": [the run's integer seeds]}}, e.g. {{\"seeds\": [0, 42]}}; it holds "
-          f"{path.read_text()[:200]!r}. Restore it from the run it came from") from None
-    return seeds
-  if is_legacy_single(workdir):
-    return [int(ckpt_lib.load_config_dict(workdir).get("seed", 0))]
-  raise ckpt_lib.CheckpointError(f"{workdir} is not a training workdir (no {SEEDS_FILE} or {ckpt_lib.CONFIG_FILE})")
+      return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+      raise ckpt_lib.CheckpointError(f"{path} is corrupt ({e}); pack the run again") from e
+
+  @property
+  def final_eval_dir(self) -> Path:
+    return self.path / FINAL_EVAL_DIR
 
 
-def seed_index(workdir: str | os.PathLike, index: int) -> int:
-  """The seed at position `index` of a run's seeds.json, with a clear error when out of range."""
-  seeds = read_seeds(workdir)
-  if not 0 <= index < len(seeds):
-    raise ckpt_lib.CheckpointError(f"--seed_index {index} is out of range: {workdir} holds seeds {seeds} "
-                                   f"(indices 0..{len(seeds) - 1})")
-  return seeds[index]
+def read_seeds(workdir) -> list[int]:
+  """The seeds of a workdir (`Workdir`, or its path)."""
+  return list(Workdir.of(workdir).seeds)
 
 
-def metrics_path(workdir: str | os.PathLike, seed: Optional[int] = None) -> Path:
-  """The metrics.jsonl of one seed of a run (default: the first); the top-level one of an older workdir."""
-  workdir = Path(workdir)
-  if not is_run(workdir):
-    return workdir / metrics_lib.METRICS_FILE
-  seeds = read_seeds(workdir)
-  return seed_dir(workdir, seeds[0] if seed is None else seed) / metrics_lib.METRICS_FILE
+def seed_index(workdir, index: int) -> int:
+  """The seed at position `index` of a workdir's seeds, with a clear error when out of range."""
+  return Workdir.of(workdir).seed_at(index)
 
 
-def read_metrics(workdir: str | os.PathLike, seed: Optional[int] = None) -> list[dict]:
-  return metrics_lib.read_metrics(metrics_path(workdir, seed))
+def metrics_path(workdir, seed: Optional[int] = None) -> Path:
+  """The metrics.jsonl of one seed of a workdir (default: the first)."""
+  return Workdir.of(workdir).metrics_path(seed)
+
+
+def read_metrics(workdir, seed: Optional[int] = None) -> list[dict]:
+  return Workdir.of(workdir).read_metrics(seed)
 
 
 def read_summary(workdir: str | os.PathLike) -> Optional[dict]:
@@ -299,82 +398,67 @@ def read_summary(workdir: str | os.PathLike) -> Optional[dict]:
 # ----------------------------------------------------------------------------- restoring a seed's params
 
 
-def checkpoint_root(workdir: str | os.PathLike, seed: int) -> tuple[Path, bool]:
-  """(folder holding the checkpoints/ of `seed`, whether its state is stacked over seeds).
-
-  This layout keeps one stacked checkpoint at the top. Older workdirs hold an unstacked
-  single run at the top, or (baseline seed folders) one unstacked run per seed_<s>/.
-  """
-  workdir = Path(workdir)
-  if (workdir / ckpt_lib.CHECKPOINT_DIR).exists():
-    return workdir, is_run(workdir)
-  sub = seed_dir(workdir, seed)
-  if (sub / ckpt_lib.CHECKPOINT_DIR).exists():
-    return sub, False
-  raise ckpt_lib.CheckpointError(f"no checkpoints in {workdir} (expected {workdir / ckpt_lib.CHECKPOINT_DIR})")
-
-
-def load_params(agents, workdir: str | os.PathLike, index: int = 0, step: Optional[int] = None):
+def load_params(agents, workdir, index: int = 0, step: Optional[int] = None):
   """(config of that seed, params, source) of the seed at position `index` of a workdir's seeds.
 
-  Any algorithm, this layout or an older one. `step`: a checkpoint number (default: the
+  Any algorithm; `workdir` a `Workdir` or its path. `step`: a checkpoint number (default: the
   best by evaluation return, else the latest). `agents`: the `lfa_jax.agents` package, whose
   `module(algo).build_state` gives the state to restore into.
   """
   import jax
   import jax.numpy as jnp
 
-  workdir = Path(workdir)
-  if not workdir.exists():
-    raise MissingPathError(f"{workdir} does not exist; pass a training workdir")
-  seeds = read_seeds(workdir)
-  seed = seed_index(workdir, index)
-  record = packed_params_record(workdir, seed)
+  wd = Workdir.of(workdir)
+  seed = wd.seed_at(index)
+  config = wd.seed_config(seed)
+  if wd.exported:
+    return _load_exported_params(agents, wd, step)
+  record = wd.params_record(seed)
   if record is not None:
-    return _load_packed_params(agents, workdir, seed, step, record)
-  root, stacked = checkpoint_root(workdir, seed)
-  config = seeds_lib.seed_config(ckpt_lib.load_config(root), seed)
-  algo = ckpt_lib.saved_algo(config)
-  single = agents.module(algo).build_state(config)
-  target = (jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(seeds), *a.shape)), single)
-            if stacked else single)
-  checkpointer = ckpt_lib.Checkpointer(root, create=False)
+    return _load_packed_params(agents, wd, seed, step, record)
+  if not wd.checkpoint_dir.exists():
+    raise ckpt_lib.CheckpointError(f"no checkpoints in {wd.path} (expected {wd.checkpoint_dir})")
+  single = agents.module(wd.algo).build_state(config)
+  target = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(wd.seeds), *a.shape)), single)
+  checkpointer = ckpt_lib.Checkpointer(wd.path, create=False)
   try:
     if step is None:
       step = checkpointer.best_step() or checkpointer.latest_step()
     state, host, _ = checkpointer.restore(target, step, with_replay=False)
   finally:
     checkpointer.close()
-  ckpt_lib.check_algo(host, algo, checkpointer.directory / str(step))
-  params = seeds_lib.index(state.params, seeds.index(seed)) if stacked else state.params
-  where = f"{checkpointer.directory / str(step)}" + (f" seed {seed}" if len(seeds) > 1 else "")
+  ckpt_lib.check_algo(host, wd.algo, checkpointer.directory / str(step))
+  params = seeds_lib.index(state.params, wd.seeds.index(seed))
+  where = f"{checkpointer.directory / str(step)}" + (f" seed {seed}" if len(wd.seeds) > 1 else "")
   return config, params, f"{where} (env step {host['env_steps']})"
 
 
-def packed_params_record(workdir: str | os.PathLike, seed: int) -> Optional[dict]:
-  """The params.json of `seed` in a params-only pack (no checkpoints/), else None."""
-  workdir = Path(workdir)
-  path = seed_dir(workdir, seed) / PARAMS_RECORD
-  if (workdir / ckpt_lib.CHECKPOINT_DIR).exists() or not path.exists():
-    return None
+def _load_exported_params(agents, wd: Workdir, step: Optional[int]):
+  if step is not None:
+    raise ckpt_lib.CheckpointError(f"{wd.path} is an exported folder: it holds one set of params, not checkpoint "
+                                   f"{step}; leave --step out")
+  target = agents.module(wd.algo).build_state(wd.config)
+  path = wd.params_dir(wd.seeds[0])
   try:
-    return json.loads(path.read_text())
-  except json.JSONDecodeError as e:
-    raise ckpt_lib.CheckpointError(f"{path} is corrupt ({e}); pack the run again") from e
+    params = ckpt_lib.restore_params(path, target.params)
+  except Exception as e:
+    raise ckpt_lib.CheckpointError(f"exported params in {path} are corrupt or do not match "
+                                   f"{wd.path / ckpt_lib.CONFIG_FILE} ({type(e).__name__}: {e})") from e
+  return wd.config, params, str(path)
 
 
-def _load_packed_params(agents, workdir: Path, seed: int, step: Optional[int], record: dict):
+def _load_packed_params(agents, wd: Workdir, seed: int, step: Optional[int], record: dict):
   if step is not None and int(step) != record["checkpoint_step"]:
     raise ckpt_lib.CheckpointError(
-        f"{workdir} holds the final params of each seed alone (checkpoint {record['checkpoint_step']} of the "
+        f"{wd.path} holds the final params of each seed alone (checkpoint {record['checkpoint_step']} of the "
         f"run), not checkpoint {step}: leave --step out")
-  config = seeds_lib.seed_config(ckpt_lib.load_config(workdir), seed)
-  target = agents.module(ckpt_lib.saved_algo(config)).build_state(config).params
-  path = (seed_dir(workdir, seed) / PARAMS_DIR).absolute()
+  config = wd.seed_config(seed)
+  target = agents.module(wd.algo).build_state(config).params
+  path = wd.params_dir(seed).absolute()
   try:
     params = ckpt_lib.restore_params(path, target)
   except Exception as e:
-    raise ckpt_lib.CheckpointError(f"packed params in {path} are corrupt or do not match {workdir / ckpt_lib.CONFIG_FILE} "
+    raise ckpt_lib.CheckpointError(f"packed params in {path} are corrupt or do not match {wd.path / ckpt_lib.CONFIG_FILE} "
                                    f"({type(e).__name__}: {e}); pack the run again") from e
   digest = ckpt_lib.tree_digest(params)
   if digest != record.get("params_sha256"):
@@ -385,7 +469,7 @@ def _load_packed_params(agents, workdir: Path, seed: int, step: Optional[int], r
 
 # ----------------------------------------------------------------------------- packing a run for a commit
 
-def _dir_bytes(path: Path) -> int:
+def dir_bytes(path: Path) -> int:
   """Bytes of the regular files under `path`, symlinks neither counted nor followed."""
   total = 0
   for folder, _, files in os.walk(path):
@@ -396,12 +480,11 @@ def _dir_bytes(path: Path) -> int:
   return total
 
 
-# What `pack` copies of a run folder, and nothing else: these files at its top (metrics.jsonl: older
-# single-run workdirs), final_eval/*.json, and per seed_<s>/ of its seeds.json these files and folders.
-_RUN_FILES = (ckpt_lib.CONFIG_FILE, "seeds.json", "summary.json", "forked_from.json", "split_from.json",
-              metrics_lib.METRICS_FILE)
-_SEED_FILES = (ckpt_lib.CONFIG_FILE, metrics_lib.METRICS_FILE, "params.json")
-_SEED_TREES = ("params", "tb")  # exported params (a params-only pack), TensorBoard event files
+# What `pack` copies of a run folder, and nothing else: these files at its top, final_eval/*.json, and per
+# seed_<s>/ of its seeds.json these files and folders.
+_RUN_FILES = (ckpt_lib.CONFIG_FILE, SEEDS_FILE, SUMMARY_FILE, "forked_from.json", "split_from.json")
+_SEED_FILES = (ckpt_lib.CONFIG_FILE, metrics_lib.METRICS_FILE, PARAMS_RECORD)
+_SEED_TREES = (PARAMS_DIR, "tb")  # exported params (a params-only pack), TensorBoard event files
 # Files of a folder that holds runs (bin/ablate.py's record of its variants).
 _CONTAINER_FILES = ("ablate.json",)
 
@@ -465,7 +548,7 @@ class _NamedCopy:
       self.file(f)
     self._skip_link(run / FINAL_EVAL_DIR)
     if is_run(run) and not (run / SEEDS_FILE).is_symlink():
-      for seed in read_seeds(run):
+      for seed in _read_seeds_file(run / SEEDS_FILE):
         d = seed_dir(run, seed)
         if self._skip_link(d):
           continue
@@ -554,8 +637,8 @@ def pack(agents, workdir: str | os.PathLike, out: str | os.PathLike, all_steps: 
   copy.containers(runs)
   for run in runs:
     copy.run(run, keep[run])
-  return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": _dir_bytes(dest),
-          "dropped_bytes": max(_dir_bytes(src) - copy.bytes, 0), "skipped": copy.skipped}
+  return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": dir_bytes(dest),
+          "dropped_bytes": max(dir_bytes(src) - copy.bytes, 0), "skipped": copy.skipped}
 
 
 def _pack_params(agents, src: Path, dest: Path, runs: list) -> dict:
@@ -584,8 +667,9 @@ def _pack_params(agents, src: Path, dest: Path, runs: list) -> dict:
   for run in runs:
     step, env_steps = latest[run]
     out = dest / run.relative_to(src)
-    for index, seed in enumerate(read_seeds(run)):
-      _, params, source = load_params(agents, run, index, step)
+    wd = Workdir.open(run)
+    for index, seed in enumerate(wd.seeds):
+      _, params, source = load_params(agents, wd, index, step)
       params = jax.device_get(params)
       folder = seed_dir(out, seed)
       folder.mkdir(parents=True, exist_ok=True)
@@ -593,8 +677,8 @@ def _pack_params(agents, src: Path, dest: Path, runs: list) -> dict:
       ckpt_lib.write_json_atomic(folder / PARAMS_RECORD, {
           "checkpoint_step": int(step), "env_steps": env_steps, "source": source,
           "params_sha256": ckpt_lib.tree_digest(params)})
-  return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": _dir_bytes(dest),
-          "dropped_bytes": max(_dir_bytes(src) - copy.bytes, 0), "skipped": copy.skipped}
+  return {"runs": [str(r.relative_to(src)) for r in runs], "bytes": dir_bytes(dest),
+          "dropped_bytes": max(dir_bytes(src) - copy.bytes, 0), "skipped": copy.skipped}
 
 
 def merge(agents, sources, dest: str | os.PathLike) -> dict:
@@ -627,7 +711,7 @@ def merge(agents, sources, dest: str | os.PathLike) -> dict:
     raise FileExistsError(f"{dest} exists and is not empty; pick a new folder or remove it")
   # Every piece is checked in full before anything is written: each seed's params restore and match the sha256
   # in its params.json, the configs agree, the seeds are disjoint.
-  seeds, configs = [], []
+  seeds, configs, pieces = [], [], []
   for src in sources:
     if not src.is_dir():
       raise MissingPathError(f"{src} does not exist; pass run folders packed with bin/pack.py --params_only")
@@ -636,8 +720,9 @@ def merge(agents, sources, dest: str | os.PathLike) -> dict:
     if (src / ckpt_lib.CHECKPOINT_DIR).exists():
       raise ckpt_lib.CheckpointError(f"{src} holds checkpoints: merge params-only packs of finished runs "
                                      f"(bin/pack.py --params_only)")
-    configs.append(ckpt_lib.load_config_dict(src))
-    for seed in read_seeds(src):
+    pieces.append(Workdir.open(src))
+    configs.append(ckpt_lib.config_to_dict(pieces[-1].config))
+    for seed in pieces[-1].seeds:
       if seed in seeds:
         raise UsageError(f"seed {seed} is in more than one of {[str(s) for s in sources]}: the pieces must have "
                          f"disjoint seeds")
@@ -647,16 +732,16 @@ def merge(agents, sources, dest: str | os.PathLike) -> dict:
     if diff:
       details = "; ".join(f"{k}: {a!r} in {sources[0]}, {b!r} in {src}" for k, (a, b) in diff.items())
       raise UsageError(f"{src} was trained with another config than {sources[0]} ({details}); merge runs of one config")
-  for src in sources:
-    for seed in read_seeds(src):
-      record = packed_params_record(src, seed)
+  for src, piece in zip(sources, pieces):
+    for seed in piece.seeds:
+      record = piece.params_record(seed)
       if record is None:
         raise ckpt_lib.CheckpointError(f"{src} has no packed params for seed {seed} "
                                        f"({seed_dir(src, seed) / PARAMS_RECORD}); pack it with --params_only")
-      if not (seed_dir(src, seed) / PARAMS_DIR).is_dir():
-        raise ckpt_lib.CheckpointError(f"{src} has no params for seed {seed} (no folder {seed_dir(src, seed) / PARAMS_DIR}"
+      if not piece.params_dir(seed).is_dir():
+        raise ckpt_lib.CheckpointError(f"{src} has no params for seed {seed} (no folder {piece.params_dir(seed)}"
                                        f"); pack that run again with --params_only")
-      _load_packed_params(agents, src, seed, None, record)  # restores them and checks their sha256
+      _load_packed_params(agents, piece, seed, None, record)  # restores them and checks their sha256
   summaries = [read_summary(src) or {} for src in sources]
   final_evals = join_final_evals(sources, dest, seeds)
   # Written into a temporary folder beside dest and renamed into place: dest appears whole or not at all.
@@ -664,8 +749,8 @@ def merge(agents, sources, dest: str | os.PathLike) -> dict:
   tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.merging-", dir=dest.parent))
   try:
     shutil.copy(sources[0] / ckpt_lib.CONFIG_FILE, tmp / ckpt_lib.CONFIG_FILE)
-    for src in sources:
-      for seed in read_seeds(src):
+    for src, piece in zip(sources, pieces):
+      for seed in piece.seeds:
         shutil.copytree(seed_dir(src, seed), seed_dir(tmp, seed), symlinks=True)
     ckpt_lib.write_json_atomic(tmp / SEEDS_FILE, {"seeds": seeds})
     summary = dict(summaries[0], seeds=seeds)
@@ -674,8 +759,8 @@ def merge(agents, sources, dest: str | os.PathLike) -> dict:
     walls = [piece.get("wall_s") for piece in summaries]
     summary["wall_s"] = float(sum(walls)) if all(w is not None for w in walls) else None
     summary["starts"] = [start for piece in summaries for start in piece.get("starts", [])]
-    summary["merged_from"] = [{"workdir": str(src), "seeds": read_seeds(src), "wall_s": piece.get("wall_s"),
-                               "starts": piece.get("starts", [])} for src, piece in zip(sources, summaries)]
+    summary["merged_from"] = [{"workdir": str(src), "seeds": wd.seeds, "wall_s": piece.get("wall_s"),
+                               "starts": piece.get("starts", [])} for src, wd, piece in zip(sources, pieces, summaries)]
     ckpt_lib.write_json_atomic(tmp / SUMMARY_FILE, summary)
     for name, doc in final_evals.items():
       ckpt_lib.write_json_atomic(tmp / FINAL_EVAL_DIR / f"{name}.json", doc)
@@ -770,14 +855,15 @@ def split(agents, src: str | os.PathLike, dest: str | os.PathLike, seeds, step: 
   src, dest = Path(src), Path(dest)
   if not is_run(src):
     raise ckpt_lib.CheckpointError(f"{src} is not a training workdir of this layout (no {SEEDS_FILE})")
-  have = read_seeds(src)
+  wd = Workdir.open(src)
+  have = wd.seeds
   seeds = [int(x) for x in seeds]
   if not seeds or len(set(seeds)) != len(seeds) or any(x not in have for x in seeds):
     raise UsageError(f"--seeds must be distinct seeds of {src}, which holds {have}; got {seeds}")
   if ckpt_lib.has_checkpoint(dest) or (dest.exists() and any(dest.iterdir())):
     raise FileExistsError(f"{dest} exists and is not empty; pick a new folder for the split")
-  config = ckpt_lib.load_config(src)
-  single = agents.module(ckpt_lib.saved_algo(config)).build_state(seeds_lib.seed_config(config, have[0]))
+  config = wd.config
+  single = agents.module(wd.algo).build_state(wd.seed_config(have[0]))
   target = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(have), *a.shape)), single)
   checkpointer = ckpt_lib.Checkpointer(src, create=False)
   try:
@@ -856,15 +942,16 @@ def fork(src: str | os.PathLike, dest: str | os.PathLike, config, step: Optional
     host = checkpointer.restore_host(step)  # names the checkpoints there if `step` is not one of them
   finally:
     checkpointer.close()
-  ckpt_lib.check_algo(host, config.get("algo", ckpt_lib.DEFAULT_ALGO), src)
-  changes = ckpt_lib.config_changes(ckpt_lib.load_config_dict(src), config)
+  wd = Workdir.open(src)
+  ckpt_lib.check_algo(host, config.algo, src)
+  changes = ckpt_lib.config_changes(ckpt_lib.config_to_dict(wd.config), config)
   changes.pop("log.machine", None)  # where each run started: informational
   record = {"workdir": str(src.absolute()), "step": step, "env_steps": int(host["env_steps"]),
             "stage": host.get("stage"), "changes": {k: {"from": a, "to": b} for k, (a, b) in changes.items()}}
   shutil.copytree(src / ckpt_lib.CHECKPOINT_DIR / str(step), dest / ckpt_lib.CHECKPOINT_DIR / str(step))
   shutil.copy(src / SEEDS_FILE, dest / SEEDS_FILE)
-  for seed in read_seeds(src):
-    log_file = seed_dir(src, seed) / metrics_lib.METRICS_FILE
+  for seed in wd.seeds:
+    log_file = wd.metrics_path(seed)
     if log_file.exists():
       seed_dir(dest, seed).mkdir(parents=True, exist_ok=True)
       shutil.copy(log_file, seed_dir(dest, seed) / metrics_lib.METRICS_FILE)

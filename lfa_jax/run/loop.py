@@ -225,16 +225,10 @@ class Loop:
   def _open(self, make_agent, stop_after) -> None:
     self._check_seeds_file()
     ckpt_lib.check_config(self.workdir, self.config)
-    older_seed_folders = (not (self.workdir / ckpt_lib.CHECKPOINT_DIR).exists()
-                          and any(self.workdir.glob(f"seed_*/{ckpt_lib.CHECKPOINT_DIR}")))
     if not (self.workdir / ckpt_lib.CHECKPOINT_DIR).exists() and any(self.workdir.glob(f"seed_*/{layout.PARAMS_RECORD}")):
       raise ckpt_lib.CheckpointError(
           f"{self.workdir} is a params-only copy of a finished run (bin/pack.py --params_only): it evaluates, but "
           f"training cannot resume from it. Train in a new workdir.")
-    if older_seed_folders or (layout.is_legacy_single(self.workdir) and ckpt_lib.has_checkpoint(self.workdir)):
-      raise ckpt_lib.CheckpointError(
-          f"{self.workdir} holds single-run checkpoints of an older layout: they still evaluate (bin/evaluate.py), "
-          f"but training cannot resume it. Start a new workdir.")
     self.agent = make_agent(self.config, self.seeds, self.seed_exec)
     self.exact_resume = None  # set by _restore: whether the resumed run goes on as the uninterrupted one
     self.state = self.agent.init_state()
@@ -283,7 +277,7 @@ class Loop:
   def _check_seeds_file(self) -> None:
     path = self.workdir / layout.SEEDS_FILE
     if path.exists() and ckpt_lib.has_checkpoint(self.workdir):  # no checkpoint: a fresh workdir
-      old = layout.read_seeds(self.workdir)
+      old = layout.Workdir.open(self.workdir).seeds
       if old != self.seeds:
         raise ckpt_lib.CheckpointError(
             f"workdir {self.workdir} holds seeds {old}, not {self.seeds}. Pass the same seeds to resume, "
@@ -409,7 +403,7 @@ class Loop:
 
   def _variant(self) -> str:
     """LFA's variant, or the baseline's algo (the name of a row in the reports)."""
-    return self.config.get("variant", self.agent.algo) if self.agent.algo == "lfa" else self.agent.algo
+    return self.config.variant if self.agent.algo == "lfa" else self.agent.algo
 
   def write_summary(self) -> dict:
     summary = {"algo": self.agent.algo, "variant": self._variant(),
@@ -438,13 +432,13 @@ class Loop:
     now = _update_counts(self.state)
     bad, good = now[0] - self._updates[0], now[1] - self._updates[1]
     self._updates = now
-    limit = int(self.config.train.get("max_nonfinite_steps", 0))
+    limit = int(self.config.train.max_nonfinite_steps)
     for i, h in enumerate(self.host["per_seed"]):
       run = int(h.get("nonfinite_run", 0))
       run = run + int(bad[i]) if good[i] == 0 else int(bad[i])  # an applied update ends a run of skipped ones
       h["nonfinite_run"] = run
       if limit and run >= limit:
-        lr = self.config.optim.get("lr")
+        lr = self.config.optim.lr
         raise TrainingDiverged(
             f"seed {self.seeds[i]}: {run} updates in a row were non-finite and skipped, by env step "
             f"{self.env_steps} (stage {self.host['stage']}): the step size is likely too large (optim.lr {lr}) or "

@@ -84,7 +84,7 @@ def measure(agents, config, repeats: int = 2, envs: bool = True, log=print) -> T
   `agents`: the `lfa_jax.agents` package; the algorithm's module times its own calls
   (`plan_timings`, which LFA and ppo_stack have).
   """
-  algo = config.get("algo", "lfa")
+  algo = config.algo
   kind = agents.module(algo)
   if not hasattr(kind, "plan_timings"):
     raise UsageError(f"the planner plans LFA and ppo_stack runs; config.algo is {algo!r}")
@@ -137,9 +137,9 @@ def estimate(agents, config, timings: Timings, eval_len: Optional[float] = None)
   out["pretrain_s"] = t.pretrain_epochs * batches * timings.pretrain_ms / 1000
   out["stage1_s"] = out["collect_s"] + out["pretrain_s"]
   steps2 = max(0, int(t.total_steps) - int(t.pretrain_steps))
-  rollouts = agents.module(config.get("algo", "lfa")).rl_updates(config)
+  rollouts = agents.module(config.algo).rl_updates(config)
   end = int(t.pretrain_steps) + rollouts * size
-  lfa = config.get("algo", "lfa") == "lfa"
+  lfa = config.algo == "lfa"
   n_rep = 0 if config.variant == "fixedrep" or not lfa else end // t.rep_every - t.pretrain_steps // t.rep_every
   out.update(rollouts=rollouts, rep_updates=n_rep, stage2_steps=steps2)
   out["act_s"] = rollouts * t.rollout_len * timings.act_ms / 1000
@@ -197,7 +197,7 @@ def report(config, timings: Timings, est: dict) -> str:
   t = config.train
   size = t.num_envs * t.rollout_len
   row = lambda name, s, note="": f"  {name:34s} {s:10.1f} s  {_hms(s):>10s}  {note}"
-  algo = config.get("algo", "lfa")
+  algo = config.algo
   what = f"variant {config.variant}" if algo == "lfa" else f"baseline {algo}"
   lines = [
       f"net.compute_dtype {config.net.compute_dtype} -> {timings.compute_dtype}, conv_impl {config.net.conv_impl}, "

@@ -11,6 +11,7 @@ import pytest
 from scipy import special
 
 from lfa_jax import cli
+from lfa_jax import config as config_lib
 from lfa_jax.analysis import report, stats
 
 A = np.array([950.0, 930.0, 975.0, 940.0, 960.0])
@@ -97,6 +98,17 @@ def test_mean_band():
   np.testing.assert_allclose(half, 12.706204736174707 * math.sqrt(2.0) / math.sqrt(2))  # t_0.975(1) * sd / sqrt(n)
 
 
+def _saved(env="takecover", variant="joint", total=2000, seed=0, **groups) -> dict:
+  """A saved config.json of today's keys: `variant` (an LFA variant or a baseline's algo), `groups` {group: {field: value}}."""
+  c = config_lib.default_config()
+  algo = variant if variant in config_lib.BASELINES else "lfa"
+  c.env_name, c.seed, c.algo, c.variant = env, seed, algo, variant if algo == "lfa" else "joint"
+  c.train.total_steps, c.train.pretrain_steps, c.eval.episodes = total, 0, 10
+  for group, fields in groups.items():
+    c[group].update(fields)
+  return json.loads(json.dumps(config_lib.validate(c).to_dict(), default=list))
+
+
 def _fake_ablation(root: Path, finals: dict, total=2000, missing=(), env="takecover"):
   """An ablate.py folder: per variant seeds.json, summary.json, config.json, seed_<s>/metrics.jsonl."""
   for variant, values in finals.items():
@@ -104,8 +116,7 @@ def _fake_ablation(root: Path, finals: dict, total=2000, missing=(), env="takeco
     seeds = list(values)
     wd.mkdir(parents=True)
     (wd / "seeds.json").write_text(json.dumps({"seeds": seeds}))
-    (wd / "config.json").write_text(json.dumps({"env_name": env, "variant": variant,
-                                                "train": {"total_steps": total}, "eval": {"episodes": 10}}))
+    (wd / "config.json").write_text(json.dumps(_saved(env, variant, total)))
     (wd / "summary.json").write_text(json.dumps({"wall_s": 7200.0, "total_steps": total, "seeds": seeds,
                                                  "seed_exec": "loop", "backend": "cpu"}))
     for s, v in values.items():
@@ -357,10 +368,9 @@ def _fake_merged_run(root: Path, finals: dict, total=2000, env="takecover", algo
   machine = {11: "Intel Xeon, 2 cores; flags: amx_bf16; native bf16", 22: "AMD EPYC, 2 cores; NO native bf16",
              33: "AMD EPYC, 2 cores; NO native bf16"}
   dtype = {11: "bfloat16", 22: "float32", 33: "float32"}
-  config = {"env_name": env, "algo": algo, "variant": variant, "seed": seeds[0], "train": {"total_steps": total},
-            "eval": {"episodes": 10}}
+  row = variant if algo == "lfa" else algo
   (root / "seeds.json").write_text(json.dumps({"seeds": seeds}))
-  (root / "config.json").write_text(json.dumps(dict(config, net={"compute_dtype": "bfloat16"})))
+  (root / "config.json").write_text(json.dumps(_saved(env, row, total, seeds[0], net={"compute_dtype": "bfloat16"})))
   pieces = [{"workdir": "packs/s11", "seeds": [11], "wall_s": 3600.0,
              "starts": [{"machine": machine[11], "stage": "collect"}, {"machine": machine[11], "stage": "joint"}]},
             {"workdir": "packs/s22_33", "seeds": [22, 33], "wall_s": 5400.0,
@@ -370,8 +380,8 @@ def _fake_merged_run(root: Path, finals: dict, total=2000, env="takecover", algo
                                                  "backend": "cpu", "merged_from": pieces}))
   for s, v in finals.items():
     (root / f"seed_{s}").mkdir()
-    (root / f"seed_{s}" / "config.json").write_text(json.dumps(dict(config, seed=s, net={"compute_dtype": dtype[s]},
-                                                                    log={"machine": machine[s]})))
+    (root / f"seed_{s}" / "config.json").write_text(json.dumps(_saved(env, row, total, s, net={"compute_dtype": dtype[s]},
+                                                                      log={"machine": machine[s]})))
     recs = [{"step": 1000, "eval/return_mean": v / 2}, {"step": total, "eval/return_mean": v}]
     (root / f"seed_{s}" / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
 

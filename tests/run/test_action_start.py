@@ -195,7 +195,7 @@ def test_the_grid_rollout_executes_index_plus_start(monkeypatch):
   c.env.image_size = SIZE
   params = nets.init(jax.random.PRNGKey(1), (SIZE, SIZE, 1), SPACE, c)
   monkeypatch.setattr(export, "load_agent", lambda agents, workdir: types.SimpleNamespace(params=params, config=c))
-  rec = plots._rollout_frames("unused", 20, 50)  # pylint: disable=protected-access
+  rec = plots.rollout_frames("unused", 20, 50)
   assert len(rec["obs"]) == LENGTH
   executed = _executed()[-1]
   assert len(executed) == LENGTH and set(executed) <= {-1, 0, 1}

@@ -20,7 +20,7 @@ def _config(policy: str):
 
 
 def _in_training_and_saved(policy: str):
-  """The agent's in-training returns on the selection seeds, and `export.Agent.evaluate` of the same params."""
+  """The agent's in-training returns on the selection seeds, and `export.LoadedPolicy.evaluate` of the same params."""
   c = _config(policy)
   agent = agents.make_agent(c, [c.seed], "loop")
   try:
@@ -31,7 +31,7 @@ def _in_training_and_saved(policy: str):
   finally:
     agent.close()
   seeds = evaluation.env_seeds(seed_config, "select")
-  saved = export.Agent(seed_config, params, "test", agents.module("lfa")).evaluate(seeds, seed_set="select", policy=policy)
+  saved = export.LoadedPolicy(seed_config, params, "test", agents.module("lfa")).evaluate(seeds, seed_set="select", policy=policy)
   return np.asarray(returns), np.asarray(saved["returns"])
 
 

@@ -17,7 +17,7 @@ from lfa_jax.analysis import health
 from lfa_jax.config import default_config
 from lfa_jax.presets import load_config_file
 from lfa_jax.run import checkpoint as ckpt_lib
-from lfa_jax.run import evaluation, export
+from lfa_jax.run import evaluation, export, layout
 from lfa_jax.run import seeds as seeds_lib
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -124,7 +124,7 @@ def _exported_agent(folder: Path):
   state = agents.module("lfa").build_state(c)
   ckpt_lib.write_config(folder, c)
   saver = ocp.StandardCheckpointer()
-  saver.save((folder / export.PARAMS_DIR).absolute(), serialization.to_state_dict(jax.device_get(state.params)))
+  saver.save((folder / layout.PARAMS_DIR).absolute(), serialization.to_state_dict(jax.device_get(state.params)))
   saver.wait_until_finished()
   return c
 

@@ -193,23 +193,6 @@ def test_bin_evaluate_passes_all_seeds(tmp_path):
   assert "Traceback" not in done.stderr
 
 
-def test_an_older_single_run_workdir_is_one_seed(tmp_path, capsys):
-  """The layout before seeds.json (one unstacked checkpoint at the top): one seed, its config's."""
-  from lfa_jax.agents import lfa as lfa_agent
-  wd = tmp_path / "old"
-  c = _tiny("smoke")
-  ckpt_lib.write_config(wd, c)
-  checkpointer = ckpt_lib.Checkpointer(wd)
-  checkpointer.save(1, lfa_agent.build_state(c), {"env_steps": 1024, "stage": lfa_agent.STAGE_JOINT}, eval_return=1.0)
-  checkpointer.close()
-  doc = evaluate.evaluate_all_seeds(agents, wd, 2, "greedy", out=tmp_path / "elsewhere.json")
-  assert json.loads((tmp_path / "elsewhere.json").read_text()) == doc and not (wd / "final_eval").exists()
-  assert doc["seeds"] == [c.seed] and doc["checkpoint_steps"] == {str(c.seed): 1} and doc["std"] is None
-  single = evaluate.evaluate_workdir(agents, str(wd), episodes=2)
-  np.testing.assert_array_equal(_results(doc)[c.seed]["returns"], single["returns"])
-  assert "mean of 1 seed means" in capsys.readouterr().out
-
-
 def test_the_report_reads_what_all_seeds_writes(lfa_run, tmp_path):
   """bin/report.py --returns final_eval:... --extra_rows on the files of a real workdir (joint and two other policies)."""
   import csv

@@ -44,8 +44,8 @@ CHILD = textwrap.dedent("""
 
     out = {"file": lfa_jax.__file__, "loop": loop.__file__}
     spec = presets.load_config_file("takecover,cpu,ppo_stack")
-    old = presets.load_config_file("configs/takecover_ppo_stack_cpu.py")  # an old path: no such file here
-    assert spec.to_dict() == old.to_dict() == presets.get_config("takecover,ppo_stack,cpu").to_dict()
+    file = presets.load_config_file("configs/experiment.py:takecover,cpu,ppo_stack")  # no such file here: the preset
+    assert spec.to_dict() == file.to_dict() == presets.get_config("takecover,ppo_stack,cpu").to_dict()
     c = presets.load_config_file("configs/experiment.py:smoke")
     assert c.to_dict() == presets.get_config("smoke").to_dict()
     with c.unlocked():  # smaller still: Stage 1, one Stage 2 rollout with a representation update, an evaluation

@@ -19,6 +19,7 @@ from lfa_jax import agents, hardware
 from lfa_jax import config as config_lib
 from lfa_jax.agents import lfa as lfa_agent
 from lfa_jax.envs import toy
+from lfa_jax.errors import ConfigKeyError
 from lfa_jax.presets import load_config_file
 from lfa_jax.run import checkpoint as ckpt_lib
 from lfa_jax.run import export, metrics
@@ -400,7 +401,7 @@ def test_a_packed_run_has_no_replay_and_resumes_stage_2_refilling_it(finished_ru
   assert sorted(int(p.name) for p in (packed / "checkpoints").iterdir()) == sorted({latest, best})
   assert not _dirs_named(packed, "replay")
   assert layout.read_metrics(packed) == layout.read_metrics(wd)
-  assert out["bytes"] + out["dropped_bytes"] == layout._dir_bytes(wd)  # pylint: disable=protected-access
+  assert out["bytes"] + out["dropped_bytes"] == layout.dir_bytes(wd)
   with pytest.raises(FileExistsError, match="not empty"):
     layout.pack(agents, wd, packed)
   with pytest.raises(ValueError, match="inside"):
@@ -810,25 +811,44 @@ def test_train_cli_refuses_mistakes_in_one_line_with_exit_2(tmp_path):
   assert not wd.exists()
 
 
-def test_an_older_layout_workdir_still_evaluates_but_does_not_resume(tmp_path):
-  """A single run of the layout before `lfa_jax.run.layout` (metrics.jsonl and an unstacked checkpoint at the
-  top, no seeds.json): evaluation and its log still read it; resuming it is refused, writing nothing."""
-  wd = tmp_path / "old"
+def test_an_old_layout_or_an_old_config_is_refused_in_one_line(tmp_path):
+  """A single run of the layout before `lfa_jax.run.layout` (metrics.jsonl and a checkpoint at the top, no
+  seeds.json), and a run whose config.json lacks a key of today's config (written before net.input_norm
+  existed) or has one it does not know: evaluation refuses each in one line naming what is wrong, and training
+  does not resume the old config, writing nothing."""
   c = _tiny()
-  ckpt_lib.write_config(wd, c)
-  state = lfa_agent.build_state(c)
-  ckpt = ckpt_lib.Checkpointer(wd)
-  ckpt.save(1, state, {"env_steps": 3072, "stage": lfa_agent.STAGE_JOINT}, eval_return=10.0)
+  old = tmp_path / "old"
+  ckpt_lib.write_config(old, c)
+  ckpt = ckpt_lib.Checkpointer(old)
+  ckpt.save(1, lfa_agent.build_state(c), {"env_steps": 3072, "stage": lfa_agent.STAGE_JOINT}, eval_return=10.0)
   ckpt.close()
-  record = {"step": 3072, "eval/return_mean": 10.0}
-  (wd / metrics.METRICS_FILE).write_text(json.dumps(record) + "\n")
+  (old / metrics.METRICS_FILE).write_text(json.dumps({"step": 3072, "eval/return_mean": 10.0}) + "\n")
+  with pytest.raises(ckpt_lib.CheckpointError, match=r"is neither a training workdir \(no seeds.json\)"):
+    layout.Workdir.open(old)
+  line = _error_line(_evaluate_cli(old))
+  assert f"{old} is neither a training workdir" in line
+
+  wd = tmp_path / "run"
+  loop.train(agents.make_agent, c, str(wd), progress=False)
+  saved = json.loads((wd / "config.json").read_text())
+  del saved["net"]["input_norm"]
+  (wd / "config.json").write_text(json.dumps(saved))
   files = lambda: sorted((str(p.relative_to(wd)), p.stat().st_mtime_ns) for p in wd.rglob("*"))
   before = files()
-  with pytest.raises(ckpt_lib.CheckpointError, match="older layout"):
+  for reader in (layout.Workdir.open, lambda w: export.load_agent(agents, w)):
+    with pytest.raises(ConfigKeyError, match=rf"{wd / 'config.json'} is not a config of this version \(it lacks "
+                                             rf"net.input_norm\): write every key"):
+      reader(wd)
+  line = _error_line(_evaluate_cli(wd))
+  assert "it lacks net.input_norm" in line and "default_config()" in line
+  with pytest.raises(ConfigKeyError, match="it lacks net.input_norm"):
     loop.train(agents.make_agent, c, str(wd), progress=False)
   assert files() == before
-  assert layout.read_seeds(wd) == [c.seed] and layout.read_metrics(wd) == [record]
-  agent = export.load_agent(agents, wd)
-  assert agent.config.seed == c.seed and "env step 3072" in agent.source
-  for a, b in zip(jax.tree_util.tree_leaves(agent.params), jax.tree_util.tree_leaves(state.params), strict=True):
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  saved["net"]["input_norm"], saved["net"]["old_field"] = "frame", 1
+  (wd / "config.json").write_text(json.dumps(saved))
+  assert "it has unknown key(s) net.old_field" in _error_line(_evaluate_cli(wd))
+
+
+def _evaluate_cli(wd):
+  cmd = [sys.executable, str(ROOT / "bin" / "evaluate.py"), "--workdir", str(wd), "--episodes", "1"]
+  return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
