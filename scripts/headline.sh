@@ -27,6 +27,8 @@
 #   (then the same with pack and report)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# This checkout's package first, so a worktree runs its own code even when another checkout is installed.
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 # This checkout's package first, so a worktree at the frozen commit runs its own code even when
 # another checkout is installed in editable mode.
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
@@ -55,26 +57,7 @@ if [[ -n ${STOP_AFTER:-} && ${STOP_AFTER} != pretrain && ${STOP_AFTER} != collec
   exit 2
 fi
 
-stage_of() {  # the stage in a run folder's summary.json ('done' when finished), or nothing
-  [[ -f $1/summary.json ]] || return 0
-  python -c 'import json, sys; print(json.load(open(sys.argv[1])).get("stage", ""))' "$1/summary.json"
-}
-
-past_stage1() {  # whether a run folder's LFA run has begun Stage 2's rollouts (env steps past Stage 1's)
-  python -c 'import json, sys
-s, c = (json.load(open(f"{sys.argv[1]}/{n}.json")) for n in ("summary", "config"))
-print(int(s.get("stage") == "joint" and s["env_steps"] > c["train"]["pretrain_steps"]))' "$1"
-}
-
-is_params_pack() {  # a params-only pack of a finished run: run files, no checkpoints/
-  [[ -f $1/seeds.json && ! -d $1/checkpoints ]]
-}
-
-replace_dir() {  # move $1 onto $2, keeping the old $2 until the new one is in place
-  if [[ -e $2 ]]; then mv "$2" "$2.old"; fi
-  mv "$1" "$2"
-  rm -rf "$2.old"
-}
+source scripts/lib/runs.sh  # stage_of, past_stage1, is_params_pack, replace_dir, bring_in
 
 finished() {  # whether seed $1 is finished, here or in its committed pack
   local seed=$1
@@ -82,21 +65,8 @@ finished() {  # whether seed $1 is finished, here or in its committed pack
 }
 
 train_seed() {
-  local seed=$1 dir=$runs/s$seed pack=$packs/s$seed
-  if [[ ! -d $dir ]] && is_params_pack "$pack"; then
-    echo "seed $seed: finished (params-only pack $pack)"
-    return 0
-  fi
-  if [[ ! -d $dir && -d $pack/checkpoints ]]; then
-    echo "seed $seed: resuming from the resume pack $pack"
-    mkdir -p "$runs"
-    cp -r "$pack" "$dir.copy"
-    mv "$dir.copy" "$dir"
-  fi
-  if [[ $(stage_of "$dir") == done ]]; then
-    echo "seed $seed: finished ($dir)"
-    return 0
-  fi
+  local seed=$1 dir=$runs/s$seed
+  if [[ $(bring_in "seed $seed" "$dir" "$packs/s$seed") == finished ]]; then return 0; fi
   echo "seed $seed: training $config in $dir"
   python bin/train.py --config "$config" --config.seed="$seed" --workdir "$dir" --noprogress \
     ${STOP_AFTER:+--stop_after "$STOP_AFTER"}

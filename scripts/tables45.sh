@@ -67,34 +67,7 @@ done
 is_baseline() { [[ $1 == ppo_stack || $1 == sac_stack ]]; }
 wants() { [[ " $pieces " == *" $1 "* ]]; }
 
-stage_of() {  # the stage in a run folder's summary.json ('done' when finished), or nothing
-  [[ -f $1/summary.json ]] || return 0
-  python -c 'import json, sys; print(json.load(open(sys.argv[1])).get("stage", ""))' "$1/summary.json"
-}
-
-past_stage1() {  # whether a run folder's LFA run has begun Stage 2's rollouts (env steps past Stage 1's)
-  python -c 'import json, sys
-s, c = (json.load(open(f"{sys.argv[1]}/{n}.json")) for n in ("summary", "config"))
-print(int(s.get("stage") in ("joint", "done") and s["env_steps"] > c["train"]["pretrain_steps"]))' "$1"
-}
-
-at_stage1_end() {  # whether a run folder's LFA run stands at the end of Stage 1 (stopped there)
-  [[ -f $1/summary.json && $(stage_of "$1") == joint && $(past_stage1 "$1") == 0 ]]
-}
-
-latest_checkpoint() {  # the newest finished checkpoint number of a run folder
-  ls "$1/checkpoints" | grep -E '^[0-9]+$' | sort -n | tail -1
-}
-
-is_params_pack() {  # a params-only pack of a finished run: run files, no checkpoints/
-  [[ -f $1/seeds.json && ! -d $1/checkpoints ]]
-}
-
-replace_dir() {  # move $1 onto $2, keeping the old $2 until the new one is in place
-  if [[ -e $2 ]]; then mv "$2" "$2.old"; fi
-  mv "$1" "$2"
-  rm -rf "$2.old"
-}
+source scripts/lib/runs.sh  # stage_of, past_stage1, at_stage1_end, latest_checkpoint, is_params_pack, replace_dir, bring_in
 
 finished() {  # whether piece $1 is finished, here or in its committed pack
   [[ $(stage_of "$runs/$1") == done ]] || is_params_pack "$packs/$1"
@@ -105,25 +78,6 @@ running() {  # whether a training process of piece $1 is running on this machine
     pgrep -f -- "--variants $1 --seeds [^ ]+ --workdir $runs( |$)" > /dev/null
   else
     pgrep -f -- "--workdir $runs/$1( |$)" > /dev/null
-  fi
-}
-
-bring_in() {  # 'finished' when piece $1 needs no training; copies its resume pack in on a new machine
-  local dir=$runs/$1 pack=$packs/$1
-  if [[ ! -d $dir ]] && is_params_pack "$pack"; then
-    echo "$1: finished (params-only pack $pack)" >&2
-    echo finished
-    return 0
-  fi
-  if [[ ! -d $dir && -d $pack/checkpoints ]]; then
-    echo "$1: resuming from the resume pack $pack" >&2
-    mkdir -p "$runs"
-    cp -r "$pack" "$dir.copy"
-    mv "$dir.copy" "$dir"
-  fi
-  if [[ $(stage_of "$dir") == done ]]; then
-    echo "$1: finished ($dir)" >&2
-    echo finished
   fi
 }
 
@@ -141,7 +95,7 @@ train_baseline() {
 
 joint_stage1() {  # joint's Stage 1, stopped at its end unless joint is already there or past it
   local dir=$runs/joint
-  if [[ $(bring_in joint) == finished ]]; then return 0; fi
+  if [[ $(bring_in joint "$runs/joint" "$packs/joint") == finished ]]; then return 0; fi
   if [[ -f $dir/summary.json ]] && { at_stage1_end "$dir" || [[ $(past_stage1 "$dir") == 1 ]]; }; then
     return 0
   fi
@@ -151,7 +105,7 @@ joint_stage1() {  # joint's Stage 1, stopped at its end unless joint is already 
 
 train_shared() {  # variant $1 from joint's Stage 1 checkpoint (or on from its own checkpoints)
   local variant=$1 dir=$runs/$1 joint=$runs/joint
-  if [[ $(bring_in "$variant") == finished ]]; then return 0; fi
+  if [[ $(bring_in "$variant" "$runs/$variant" "$packs/$variant") == finished ]]; then return 0; fi
   if [[ -d $dir/checkpoints ]]; then
     echo "$variant: resuming in $dir"
     train_lfa "$variant"
@@ -171,7 +125,7 @@ train_shared() {  # variant $1 from joint's Stage 1 checkpoint (or on from its o
 
 train_piece() {
   local piece=$1
-  if [[ $(bring_in "$piece") == finished ]]; then return 0; fi
+  if [[ $(bring_in "$piece" "$runs/$piece" "$packs/$piece") == finished ]]; then return 0; fi
   echo "$piece: seeds $seed_list in $runs/$piece"
   if is_baseline "$piece"; then train_baseline "$piece"; else train_lfa "$piece"; fi
 }
@@ -194,7 +148,7 @@ train() {
   if [[ ${PLAN:-0} == 1 ]]; then plan; fi
   local piece shared=()
   for piece in $shares_stage1; do
-    if wants "$piece" && [[ $(bring_in "$piece") != finished ]]; then shared+=("$piece"); fi
+    if wants "$piece" && [[ $(bring_in "$piece" "$runs/$piece" "$packs/$piece") != finished ]]; then shared+=("$piece"); fi
   done
   if wants joint || (( ${#shared[@]} )); then joint_stage1; fi
   for piece in "${shared[@]}"; do train_shared "$piece"; done
