@@ -372,7 +372,9 @@ class Workdir:
 
 
 def read_seeds(workdir) -> list[int]:
-  """The seeds of a workdir (`Workdir`, or its path)."""
+  """The seeds of a workdir (`Workdir`, or its path: a run's seeds.json is read alone)."""
+  if not isinstance(workdir, Workdir) and is_run(workdir):
+    return _read_seeds_file(Path(workdir) / SEEDS_FILE)
   return list(Workdir.of(workdir).seeds)
 
 
@@ -382,12 +384,17 @@ def seed_index(workdir, index: int) -> int:
 
 
 def metrics_path(workdir, seed: Optional[int] = None) -> Path:
-  """The metrics.jsonl of one seed of a workdir (default: the first)."""
-  return Workdir.of(workdir).metrics_path(seed)
+  """The metrics.jsonl of one seed of a workdir (default: the first). Given a path, config.json is not read, so a
+  run still being written can be followed; a folder without seeds.json is read as an export (its log at the top)."""
+  if isinstance(workdir, Workdir):
+    return workdir.metrics_path(seed)
+  if not is_run(workdir):
+    return Path(workdir) / metrics_lib.METRICS_FILE
+  return seed_dir(workdir, read_seeds(workdir)[0] if seed is None else seed) / metrics_lib.METRICS_FILE
 
 
 def read_metrics(workdir, seed: Optional[int] = None) -> list[dict]:
-  return Workdir.of(workdir).read_metrics(seed)
+  return metrics_lib.read_metrics(metrics_path(workdir, seed))
 
 
 def read_summary(workdir: str | os.PathLike) -> Optional[dict]:

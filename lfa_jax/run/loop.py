@@ -277,7 +277,7 @@ class Loop:
   def _check_seeds_file(self) -> None:
     path = self.workdir / layout.SEEDS_FILE
     if path.exists() and ckpt_lib.has_checkpoint(self.workdir):  # no checkpoint: a fresh workdir
-      old = layout.Workdir.open(self.workdir).seeds
+      old = layout.read_seeds(self.workdir)
       if old != self.seeds:
         raise ckpt_lib.CheckpointError(
             f"workdir {self.workdir} holds seeds {old}, not {self.seeds}. Pass the same seeds to resume, "

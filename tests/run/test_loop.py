@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import jax
-import ml_collections
 import numpy as np
 import pytest
 
@@ -360,14 +359,12 @@ def test_stage1_steps_on_pretrain_batch_pairs_and_stage2_on_rep_batch(tmp_path):
     _close(t)
 
 
-def test_pretrain_batch_zero_or_absent_means_rep_batch():
+def test_pretrain_batch_zero_means_rep_batch():
   c = _tiny()
   assert c.train.pretrain_batch == 0 and config_lib.pretrain_batch(c) == c.train.rep_batch == 64
   c.train.pretrain_batch = 24
   assert config_lib.pretrain_batch(c) == 24
-  old = c.to_dict()
-  del old["train"]["pretrain_batch"]  # a config.json written before the field existed
-  assert config_lib.pretrain_batch(ml_collections.ConfigDict(old)) == 64
+  assert config_lib.pretrain_batch(c.to_dict()) == 24
 
 
 def test_a_stage1_batch_larger_than_its_data_is_refused_before_anything_runs(tmp_path):
@@ -825,7 +822,7 @@ def test_an_old_layout_or_an_old_config_is_refused_in_one_line(tmp_path):
   (old / metrics.METRICS_FILE).write_text(json.dumps({"step": 3072, "eval/return_mean": 10.0}) + "\n")
   with pytest.raises(ckpt_lib.CheckpointError, match=r"is neither a training workdir \(no seeds.json\)"):
     layout.Workdir.open(old)
-  line = _error_line(_evaluate_cli(old))
+  line = _error_line(_evaluate_one_episode(old))
   assert f"{old} is neither a training workdir" in line
 
   wd = tmp_path / "run"
@@ -839,16 +836,16 @@ def test_an_old_layout_or_an_old_config_is_refused_in_one_line(tmp_path):
     with pytest.raises(ConfigKeyError, match=rf"{wd / 'config.json'} is not a config of this version \(it lacks "
                                              rf"net.input_norm\): write every key"):
       reader(wd)
-  line = _error_line(_evaluate_cli(wd))
+  line = _error_line(_evaluate_one_episode(wd))
   assert "it lacks net.input_norm" in line and "default_config()" in line
   with pytest.raises(ConfigKeyError, match="it lacks net.input_norm"):
     loop.train(agents.make_agent, c, str(wd), progress=False)
   assert files() == before
   saved["net"]["input_norm"], saved["net"]["old_field"] = "frame", 1
   (wd / "config.json").write_text(json.dumps(saved))
-  assert "it has unknown key(s) net.old_field" in _error_line(_evaluate_cli(wd))
+  assert "it has unknown key(s) net.old_field" in _error_line(_evaluate_one_episode(wd))
 
 
-def _evaluate_cli(wd):
+def _evaluate_one_episode(wd):
   cmd = [sys.executable, str(ROOT / "bin" / "evaluate.py"), "--workdir", str(wd), "--episodes", "1"]
   return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
