@@ -21,10 +21,13 @@ import time
 from pathlib import Path
 from typing import Optional
 
+from lfa_jax.config import COMPUTE_DTYPES
+
 log = logging.getLogger(__name__)
 
 AUTO = "auto"
-DTYPES = ("float32", "bfloat16")
+# The dtypes 'auto' chooses between: every value of net.compute_dtype but 'auto' itself.
+DTYPES = tuple(d for d in COMPUTE_DTYPES if d != AUTO)
 # CPU flags that matter for the conv/matmul speed of the networks, as /proc/cpuinfo names them.
 RELEVANT_FLAGS = ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx512_vnni")
 # Either of these means the CPU computes bf16 dot products natively (XLA/oneDNN use them).
@@ -119,7 +122,8 @@ def choose_dtype(backend: str, flags: Optional[frozenset], probe=None) -> tuple[
 
 
 @functools.lru_cache(maxsize=None)
-def _resolve_here(backend: str) -> tuple[str, str]:
+def resolve_here(backend: str) -> tuple[str, str]:
+  """(dtype, reason) that 'auto' resolves to on this machine's `backend`, read once per process (cached)."""
   return choose_dtype(backend, cpu_flags(read_cpuinfo()))
 
 
@@ -129,7 +133,7 @@ def resolve_compute_dtype(name: str, backend: Optional[str] = None) -> str:
     return name
   if name != AUTO:
     raise ValueError(f"net.compute_dtype must be 'auto', 'float32' or 'bfloat16', got {name!r}")
-  return _resolve_here(backend or default_backend())[0]
+  return resolve_here(backend or default_backend())[0]
 
 
 def describe(cpuinfo: Optional[str] = None, backend: Optional[str] = None) -> str:
@@ -182,7 +186,7 @@ def resolve_config(config, workdir=None):
   if saved is not None:
     dtype, reason = saved, f"kept from {Path(workdir) / 'config.json'} (resumed run)"
   elif requested == AUTO:
-    dtype, reason = _resolve_here(backend)
+    dtype, reason = resolve_here(backend)
   else:
     dtype, reason = resolve_compute_dtype(requested), "set in the config"
   c.net.compute_dtype = dtype

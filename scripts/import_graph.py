@@ -7,10 +7,13 @@ used across modules.
 ROOT (default: this checkout) holds the `lfa_jax` package. Every import counts, also those
 inside functions (a function-local import that hides a cycle is still a cycle) and
 `importlib.import_module("lfa_jax....")` calls: an f-string such as f"lfa_jax.agents.{algo}"
-is an import of every module under its constant prefix. A layer violation is an import from
-`lfa_jax.run` (the loop, evaluation, layout: algorithm-agnostic) of `lfa_jax.agents` (the
-algorithms, which build on `lfa_jax.run`; the entry points pass them in). Exit status 1 when
-there is a cycle, a layer violation or a cross-module private name.
+is an import of every module under its constant prefix. A layer violation is an import against
+the direction of `LAYERS`: from `lfa_jax.run` (the loop, evaluation, layout: algorithm-agnostic)
+of `lfa_jax.agents` (the algorithms, which build on `lfa_jax.run`; the entry points pass them
+in); from the algorithms of `lfa_jax.analysis` (which analyses trained agents); and from the
+pieces the algorithms share (`lfa_jax.nets`, `lfa_jax.rl`, `lfa_jax.envs`) of the algorithms,
+the loop or the analysis. Exit status 1 when there is a cycle, a layer violation or a
+cross-module private name.
 """
 
 import ast
@@ -19,7 +22,11 @@ import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # (lower layer, higher layer): no module of the first may import one of the second.
-LAYERS = (("lfa_jax.run", "lfa_jax.agents"),)
+_SHARED = ("lfa_jax.nets", "lfa_jax.rl", "lfa_jax.envs")
+LAYERS = (("lfa_jax.run", "lfa_jax.agents"), ("lfa_jax.agents", "lfa_jax.analysis"),
+          *((low, high) for low in _SHARED for high in ("lfa_jax.agents", "lfa_jax.run", "lfa_jax.analysis")),
+          ("lfa_jax.nets", "lfa_jax.rl"), ("lfa_jax.nets", "lfa_jax.envs"), ("lfa_jax.envs", "lfa_jax.nets"),
+          ("lfa_jax.envs", "lfa_jax.rl"))
 
 
 def module_name(path: pathlib.Path, root: pathlib.Path) -> str:

@@ -30,9 +30,9 @@ def fake_cpu(monkeypatch):
   def use(text, backend="cpu"):
     monkeypatch.setattr(hardware, "read_cpuinfo", lambda path=hardware.CPUINFO: text)
     monkeypatch.setattr(hardware, "default_backend", lambda: backend)
-    hardware._resolve_here.cache_clear()
+    hardware.resolve_here.cache_clear()
   yield use
-  hardware._resolve_here.cache_clear()
+  hardware.resolve_here.cache_clear()
 
 
 def test_cpuinfo_parsing():

@@ -59,3 +59,18 @@ def test_run_importing_agents_is_a_layer_violation_and_agents_importing_run_is_n
   })
   assert up.returncode == 0, up.stdout
   assert "lfa_jax.agents.lfa: lfa_jax.run.evaluate" in up.stdout and "layer violations: 0" in up.stdout
+
+
+def test_the_algorithms_import_no_analysis_and_the_shared_pieces_no_algorithm(tmp_path):
+  done = _graph_of(tmp_path, {
+      "lfa_jax/analysis/__init__.py": "", "lfa_jax/rl/__init__.py": "", "lfa_jax/nets/__init__.py": "",
+      "lfa_jax/analysis/health.py": "",
+      "lfa_jax/analysis/diagnose.py": "from lfa_jax.agents import lfa\n",
+      "lfa_jax/agents/lfa.py": "from lfa_jax.analysis import health\nfrom lfa_jax.rl import ppo\n",
+      "lfa_jax/rl/ppo.py": "from lfa_jax.nets import networks\n",
+      "lfa_jax/rl/losses.py": "from lfa_jax.agents import lfa\n",
+      "lfa_jax/nets/networks.py": "",
+  })
+  assert done.returncode == 1 and "cycles: 0;" in done.stdout and "layer violations: 2" in done.stdout, done.stdout
+  assert "layer: lfa_jax.agents.lfa -> lfa_jax.analysis.health" in done.stdout
+  assert "layer: lfa_jax.rl.losses -> lfa_jax.agents.lfa" in done.stdout

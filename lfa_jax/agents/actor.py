@@ -1,7 +1,7 @@
 """The host actor: N environments in worker processes feeding a jitted policy.
 
 The actor owns environments and numpy; the learner owns device arrays; they
-meet at fixed-shape `Rollout`s. The learner hands over its jitted
+meet at fixed-shape `ActorRollout`s. The learner hands over its jitted
 acting function
 
   act_fn(params, obs_u8[n, H, W, C], prev_mu f32[n, D], prev_action, is_first bool[n],
@@ -100,22 +100,30 @@ class ActorTiming(NamedTuple):
   restarts: np.ndarray
 
 
-class Rollout(NamedTuple):
-  """T steps of N envs, time-major; a pytree of fixed-shape numpy arrays.
+class ActorRollout(NamedTuple):
+  """T steps of N envs, time-major; a pytree of fixed-shape numpy arrays. `collect_random` (Stage 1's
+  uniform random actions) fills the env fields only and leaves the policy's (logp to noise_std) None;
+  a policy rollout (`collect`, `get`) fills them all.
 
   Step t: obs[t] is observed, actions[t] taken, and the transition t -> t+1
   gives rewards[t], terminated[t], truncated[t].
 
-  Attributes:
+  Attributes (the env's):
     obs: u8[T, N, *obs_shape], observation at step t, before acting.
-    actions: f32[T, N, A] (unclipped) | int32[T, N], the action act_fn returned;
-      PPO's logp is of this one.
+    actions: f32[T, N, A] (unclipped) | int32[T, N], the action act_fn returned
+      (or the random one); PPO's logp is of this one.
     rewards: f32[T, N].
     terminated: bool[T, N], transition t -> t+1 reached a terminal state.
     truncated: bool[T, N], the episode was cut after step t (time limit, or a
       worker fault: see `crashed`).
     is_first: bool[T, N], obs[t] starts an episode.
     crashed: bool[T, N], step t's transition was lost to a worker fault.
+    last_obs: u8[N, *obs_shape], the observation after step T-1 (obs[0] of the next rollout).
+    episode_return: f32[T, N], return of the episode that ended at step t
+      (terminated or truncated, not crashed); 0 elsewhere.
+    episode_length: int32[T, N], its length in steps; 0 where none ended.
+    timing: ActorTiming.
+  Attributes (the policy's):
     logp: f32[T, N], log-probability of actions[t] under the acting policy.
     values: f32[T, N], V(obs[t]).
     mu: f32[T, N, D], encoder mean of obs[t].
@@ -124,14 +132,9 @@ class Rollout(NamedTuple):
       observation of the episode (act_fn on it with prev_mu = mu[t],
       prev_action = env_actions[t], is_first False), or values[t] where crashed;
       0 elsewhere.
-    last_value: f32[N], V of the observation after step T-1 (bootstrap).
-    last_obs: u8[N, *obs_shape], that observation (obs[0] of the next rollout).
+    last_value: f32[N], V of last_obs (bootstrap).
     start_prev_mu: f32[N, D], prev_mu fed to act_fn at step 0.
     start_prev_action: the prev_action fed at step 0, [N, A] | [N].
-    episode_return: f32[T, N], return of the episode that ended at step t
-      (terminated or truncated, not crashed); 0 elsewhere.
-    episode_length: int32[T, N], its length in steps; 0 where none ended.
-    timing: ActorTiming.
     env_actions: the action the env executed, like `actions` but continuous
       ones clipped to the Box bounds; the replay and the predictor's
       prev_action take this one.
@@ -145,54 +148,31 @@ class Rollout(NamedTuple):
   truncated: np.ndarray
   is_first: np.ndarray
   crashed: np.ndarray
-  logp: np.ndarray
-  values: np.ndarray
-  mu: np.ndarray
-  zhat: np.ndarray
-  final_values: np.ndarray
-  last_value: np.ndarray
   last_obs: np.ndarray
-  start_prev_mu: np.ndarray
-  start_prev_action: np.ndarray
   episode_return: np.ndarray
   episode_length: np.ndarray
   timing: ActorTiming
-  env_actions: Optional[np.ndarray] = None  # always set by the Actor
-  noise_std: Optional[np.ndarray] = None  # always set by the Actor
+  logp: Optional[np.ndarray] = None
+  values: Optional[np.ndarray] = None
+  mu: Optional[np.ndarray] = None
+  zhat: Optional[np.ndarray] = None
+  final_values: Optional[np.ndarray] = None
+  last_value: Optional[np.ndarray] = None
+  start_prev_mu: Optional[np.ndarray] = None
+  start_prev_action: Optional[np.ndarray] = None
+  env_actions: Optional[np.ndarray] = None
+  noise_std: Optional[np.ndarray] = None
 
   def episodes(self) -> List[Tuple[float, int]]:
     """(return, length) of each episode that finished in this rollout, in time order."""
-    return finished_episodes(self)
+    t, n = np.nonzero(self.episode_length)
+    return [(float(self.episode_return[i, j]), int(self.episode_length[i, j])) for i, j in zip(t, n)]
 
   def replay_inputs(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(obs, env_actions, is_first) for `ReplayBuffer.add`: the predictor learns the executed actions."""
     if self.env_actions is None:
       raise ValueError("this rollout has no env_actions; the replay needs the executed (clipped) actions")
     return self.obs, self.env_actions, self.is_first
-
-
-class RandomRollout(NamedTuple):
-  """T steps of N envs under the uniform random policy (Stage 1); fields as in Rollout."""
-  obs: np.ndarray
-  actions: np.ndarray
-  rewards: np.ndarray
-  terminated: np.ndarray
-  truncated: np.ndarray
-  is_first: np.ndarray
-  crashed: np.ndarray
-  last_obs: np.ndarray
-  episode_return: np.ndarray
-  episode_length: np.ndarray
-  timing: ActorTiming
-
-  def episodes(self) -> List[Tuple[float, int]]:
-    return finished_episodes(self)
-
-
-def finished_episodes(rollout) -> List[Tuple[float, int]]:
-  """(return, length) of the episodes that ended in `rollout`, in time order."""
-  t, n = np.nonzero(rollout.episode_length)
-  return [(float(rollout.episode_return[i, j]), int(rollout.episode_length[i, j])) for i, j in zip(t, n)]
 
 
 class GaeInputs(NamedTuple):
@@ -207,7 +187,7 @@ class GaeInputs(NamedTuple):
   mask: Optional[np.ndarray] = None  # f32[T, N]: 0 at crashed steps, to leave out of the losses
 
 
-def rollout_targets(rollout: Rollout, gamma: float) -> GaeInputs:
+def rollout_targets(rollout: ActorRollout, gamma: float) -> GaeInputs:
   """GAE inputs that never cross an episode end and bootstrap truncations.
 
     rewards'  = rewards + gamma * final_values * (truncated & ~terminated)
@@ -374,7 +354,7 @@ class Actor:
       return self._rng.uniform(*_bounds(spec), (self.num_envs, *spec.shape)).astype(np.float32)
     return self._rng.integers(0, spec.size, self.num_envs).astype(np.int32)
 
-  def collect_random(self, num_steps: int) -> RandomRollout:
+  def collect_random(self, num_steps: int) -> ActorRollout:
     """Steps every env ceil(num_steps / N) times with uniform random actions.
 
     Successive calls continue the same episodes, so a long Stage-1 collection
@@ -407,8 +387,8 @@ class Actor:
       self._obs = res.obs
     wall = time.perf_counter() - start
     timing = _timing(wall, env_s, sim_s, 0.0, 0.0, 0, self.vec.num_restarts - restarts0)
-    return RandomRollout(obs, actions, rewards, terminated, truncated, is_first, crashed,
-                         self._obs.copy(), episode_return, episode_length, timing)
+    return ActorRollout(obs, actions, rewards, terminated, truncated, is_first, crashed,
+                        self._obs.copy(), episode_return, episode_length, timing)
 
   # -- policy rollouts -------------------------------------------------------------------
 
@@ -433,8 +413,8 @@ class Actor:
       return self.act_fn(params, obs, prev_mu, prev_action, is_first, noise, key, carry=self._carry[lo:hi])
     return self.act_fn(params, obs, prev_mu, prev_action, is_first, noise, key)
 
-  def _collect(self, params, noise_scale, key, version: int) -> Rollout:
-    """One rollout with `params` (see Rollout)."""
+  def _collect(self, params, noise_scale, key, version: int) -> ActorRollout:
+    """One rollout with `params` (see ActorRollout)."""
     start, restarts0 = time.perf_counter(), self.vec.num_restarts
     self._begin("policy")
     T, N, D, spec, G = self.rollout_len, self.num_envs, self.latent_dim, self.action_spec, len(self._groups)
@@ -521,12 +501,13 @@ class Actor:
       raise
     wall = time.perf_counter() - start
     timing = _timing(wall, env_s, sim_s, act_s, 0.0, version, self.vec.num_restarts - restarts0)
-    return Rollout(obs, actions, rewards, terminated, truncated, is_first, crashed, logp, values,
-                   mu, zhat, final_values, last_value, self._obs.copy(), start_prev_mu,
-                   start_prev_action, episode_return, episode_length, timing, env_actions,
-                   np.full((T, N), 0.0 if spec.discrete else noise, np.float32))
+    return ActorRollout(obs, actions, rewards, terminated, truncated, is_first, crashed, self._obs.copy(),
+                        episode_return, episode_length, timing, logp=logp, values=values, mu=mu, zhat=zhat,
+                        final_values=final_values, last_value=last_value, start_prev_mu=start_prev_mu,
+                        start_prev_action=start_prev_action, env_actions=env_actions,
+                        noise_std=np.full((T, N), 0.0 if spec.discrete else noise, np.float32))
 
-  def collect(self, params, noise_scale, key) -> Rollout:
+  def collect(self, params, noise_scale, key) -> ActorRollout:
     """Sync mode: one rollout of T steps of every env, all acted with `params`."""
     if self.mode != "sync":
       raise RuntimeError("collect() is for mode='sync'; use update_params()/get() when pipelined")
@@ -582,7 +563,7 @@ class Actor:
       log.exception("actor thread failed")
       self._queue.put(_Failure(e))
 
-  def get(self, timeout: Optional[float] = None) -> Rollout:
+  def get(self, timeout: Optional[float] = None) -> ActorRollout:
     """Pipelined mode: the next rollout, blocking until it is ready."""
     if self.mode != "pipelined":
       raise RuntimeError("get() is for mode='pipelined'; use collect() in sync mode")

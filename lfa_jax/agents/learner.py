@@ -4,42 +4,50 @@ Two optimiser groups, each Adam(3e-4, 0.9, 0.999) with decoupled weight decay
 1e-5 and global-norm clipping at 1.0: the representation group
 (encoder, decoder, predictor) and the policy group (actor, critic, Q head).
 With `optim.anneal_lr` both groups' Stage 2 step sizes fall linearly to 0 over the
-RL stage's PPO updates (`lr_fraction`); with `optim.pretrain_anneal_lr` the representation's
+RL stage's PPO updates (`rl.schedules.lr_fraction`); with `optim.pretrain_anneal_lr` the representation's
 Stage 1 step size falls linearly to 0 over Stage 1's updates (`pretrain_lr_fraction`).
 
 * `pretrain_step(state, batch)`: Stage 1, L_VAE + L_pred on replay pairs.
 * `representation_update(state, batch, policy_batch)`: Stage 2, the joint loss.
-* `ppo_update(state, rollout)`: `rl.ppo_update` (GAE, then `ppo_epochs` epochs of
+* `policy_update(state, rollout)`: `rl.ppo.train_on_rollout` (GAE, then `ppo_epochs` epochs of
   minibatches inside one `lax.scan`) of the actor, critic and Q head, on the latents
   stored at acting time.
 * `make_act_fn()`: the jitted acting function the host actor calls. For rnn_pred it
   also takes and returns the LSTM carry, which the actor threads per environment.
 
 Each step is one jit with the state donated. A step whose loss or gradients are
-not finite leaves params and optimiser state as they were (`rl.guarded_apply`) and
+not finite leaves params and optimiser state as they were (`guard.guarded_apply`) and
 reports `nonfinite = 1`; it still counts in `rep_steps` / `ppo_steps`, which number the updates
 attempted, so the annealed step size of each later update is the one its position in the
-schedule gives. `rep_step` and `ppo_step` are those steps before jit, with the
-config given as `rl.freeze_config(config)`.
+schedule gives. `rep_step` and `policy_step` are those steps before jit, with the
+config given as `frozen.freeze_config(config)`.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
 
-from lfa_jax.rl import losses
+from lfa_jax.agents import lfa_losses
 from lfa_jax.nets import networks as nets
 from lfa_jax import config as config_lib
-from lfa_jax import rl
+from lfa_jax.rl import frozen
+from lfa_jax.rl import guard
+from lfa_jax.rl import losses as rl_losses
+from lfa_jax.rl import ppo
+from lfa_jax.rl.optim import make_optimizer
+from lfa_jax.rl.rollout import PPORollout
+from lfa_jax.rl.schedules import linear_fraction, lr_fraction
 
 REP_GROUP = ("encoder", "decoder", "predictor")
 POLICY_GROUP = ("actor", "critic", "q")
+# The earlier name of `PPORollout` here, still imported from this module by entry points and test fixtures.
+Rollout = PPORollout
 
 
 @struct.dataclass
@@ -51,67 +59,8 @@ class TrainState:
   # Updates attempted, skipped ones included, so a skipped update does not shift the step-size
   # schedule (`lr_fraction`, `pretrain_lr_fraction`) of every later one.
   rep_steps: jax.Array      # representation / pre-training updates attempted
-  ppo_steps: jax.Array      # ppo_update calls attempted
+  ppo_steps: jax.Array      # policy updates (`policy_step`) attempted
   nonfinite_steps: jax.Array  # updates skipped because of a non-finite loss or gradient
-
-
-class Rollout(NamedTuple):
-  """What a PPO update needs from a rollout, time-major [T, N] (LFA's and ppo_stack's).
-
-  x [T, N, X] policy inputs as acted (LFA: the stored latents; ppo_stack: the u8 frame
-  stacks [T, N, H, W, kC], which its update encodes); actions [T, N] or [T, N, A] as sampled (before
-  clipping); logp, values, rewards, discounts [T, N]; last_value [N]. Rewards already
-  include the bootstrap gamma * V(final obs) at time-limit truncations; discounts are
-  gamma * (1 - done). noise_std [T, N] is the exploration noise std each action was drawn
-  with (logp is under N(loc, std^2 + noise_std^2)); None means no noise. mask [T, N] is 0
-  at steps left out of the loss (lost to an environment crash; `actor.rollout_targets`
-  makes their advantage 0, so the GAE of the steps before them bootstraps from their
-  value); None means every step counts.
-  """
-  x: jax.Array
-  actions: jax.Array
-  logp: jax.Array
-  values: jax.Array
-  rewards: jax.Array
-  discounts: jax.Array
-  last_value: jax.Array
-  noise_std: Any = None
-  mask: Any = None
-
-
-def make_optimizer(optim_cfg: Mapping[str, Any], lr_frac=1.0) -> optax.GradientTransformation:
-  """Clipping, then AdamW at `lr_frac * optim.lr`. `lr_frac` may be a traced scalar (`lr_fraction`):
-  the step size is then a value, not a schedule, so the optimiser state has the same structure
-  with or without annealing, and checkpoints of either restore into the other."""
-  return optax.chain(
-      optax.clip_by_global_norm(optim_cfg["max_grad_norm"]),
-      optax.adamw(optim_cfg["lr"] * lr_frac, b1=optim_cfg["b1"], b2=optim_cfg["b2"],
-                  weight_decay=optim_cfg["weight_decay"]),
-  )
-
-
-def rl_updates(config: Mapping[str, Any]) -> int:
-  """How many PPO updates (one per rollout) the RL stage makes: Stage 2 runs from
-  train.pretrain_steps to train.total_steps in rollouts of num_envs x rollout_len steps
-  (a baseline has no Stage 1: its pretrain_steps is 0); 0 if there are no RL steps."""
-  t = config["train"]
-  size = int(t["num_envs"]) * int(t["rollout_len"])
-  return -(-max(0, int(t["total_steps"]) - int(t["pretrain_steps"])) // size)
-
-
-def lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> jax.Array:
-  """The step-size multiplier of the RL update that follows `updates_done` PPO updates:
-  1 without `optim.anneal_lr`; with it, linear from 1 at the first update to 1/N at the
-  last of the N = `rl_updates(config)` (as CleanRL's anneal_lr), float32 []."""
-  if not config["optim"].get("anneal_lr", False):
-    return jnp.ones((), jnp.float32)
-  return _linear_fraction(updates_done, rl_updates(config))
-
-
-def _linear_fraction(updates_done: jax.Array, n: int) -> jax.Array:
-  """1 - updates_done / n, clipped to [1/n, 1] (n at least 1), float32 []."""
-  n = max(1, n)
-  return jnp.clip(1.0 - jnp.asarray(updates_done, jnp.float32) / n, 1.0 / n, 1.0)
 
 
 def pretrain_updates(config: Mapping[str, Any]) -> int:
@@ -128,7 +77,7 @@ def pretrain_lr_fraction(updates_done: jax.Array, config: Mapping[str, Any]) -> 
   N = `pretrain_updates(config)`, and 1/N past it (never 0), float32 []."""
   if not config["optim"].get("pretrain_anneal_lr", False):
     return jnp.ones((), jnp.float32)
-  return _linear_fraction(updates_done, pretrain_updates(config))
+  return linear_fraction(updates_done, pretrain_updates(config))
 
 
 def scale_component(name: str, scale: float) -> optax.GradientTransformation:
@@ -183,7 +132,7 @@ def _rep_grads(params: nets.Params, loss_fn):
   return loss, metrics, grads
 
 
-def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) -> tuple[TrainState, dict]:
+def rep_step(state: TrainState, batch: lfa_losses.RepBatch, policy_batch, config) -> tuple[TrainState, dict]:
   """One representation update (policy_batch None: Stage 1's L_VAE + L_pred); `config` frozen.
 
   In Stage 2 it follows the PPO update of its rollout, so with `optim.anneal_lr` it takes that
@@ -197,10 +146,10 @@ def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) ->
     frac = lr_fraction(jnp.maximum(state.ppo_steps - 1, 0), config)
   opt = make_rep_optimizer(config["optim"], stage1=stage1, lr_frac=frac)
   key, k_loss = jax.random.split(state.key)
-  loss_fn = functools.partial(losses.representation_loss, batch=batch, policy_batch=policy_batch,
+  loss_fn = functools.partial(lfa_losses.representation_loss, batch=batch, policy_batch=policy_batch,
                               key=k_loss, loss_cfg=config["loss"])
   loss, metrics, grads = _rep_grads(state.params, loss_fn)
-  group, opt_state, ok = rl.guarded_apply(opt, _group(state.params, REP_GROUP), state.rep_opt_state, grads, loss)
+  group, opt_state, ok = guard.guarded_apply(opt, _group(state.params, REP_GROUP), state.rep_opt_state, grads, loss)
   params = state.params.replace(**group)
   metrics = dict(metrics, **{"rep/grad_norm": optax.tree.norm(grads), "nonfinite": 1 - ok.astype(jnp.int32)})
   state = state.replace(params=params, rep_opt_state=opt_state, key=key,
@@ -209,7 +158,7 @@ def rep_step(state: TrainState, batch: losses.RepBatch, policy_batch, config) ->
   return state, metrics
 
 
-def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, dict, tuple]:
+def policy_step(state: TrainState, rollout: PPORollout, config) -> tuple[TrainState, dict, tuple]:
   """One PPO update of the policy group on a rollout; `config` frozen.
 
   Returns (state, metrics, (advantages, returns)).
@@ -218,14 +167,14 @@ def ppo_step(state: TrainState, rollout: Rollout, config) -> tuple[TrainState, d
   base = state.params
 
   def loss_fn(group, mb):
-    return losses.ppo_loss_from_config(base.replace(**group), mb, loss_cfg)
+    return rl_losses.ppo_loss_from_config(base.replace(**group), mb, loss_cfg)
 
   key, k_perm = jax.random.split(state.key)
   frac = lr_fraction(state.ppo_steps, config)
-  out = rl.ppo_update(loss_fn, make_optimizer(config["optim"], frac), _group(base, POLICY_GROUP),
-                      state.policy_opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
-                      epochs=train_cfg["ppo_epochs"],
-                      minibatch=train_cfg["minibatch"], target_kl=train_cfg["target_kl"])
+  out = ppo.train_on_rollout(loss_fn, make_optimizer(config["optim"], frac), _group(base, POLICY_GROUP),
+                             state.policy_opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
+                             epochs=train_cfg["ppo_epochs"],
+                             minibatch=train_cfg["minibatch"], target_kl=train_cfg["target_kl"])
   ok = (out.skipped == 0).astype(jnp.int32)  # the update is reported non-finite if any minibatch step was skipped
   metrics = dict(out.metrics, **{"nonfinite": 1 - ok, "ppo/advantage_mean": jnp.mean(out.advantages),
                                  "ppo/lr": config["optim"]["lr"] * frac})
@@ -243,10 +192,11 @@ class Learner:
 
   def __init__(self, config: Mapping[str, Any]):
     self.config = config
-    cfg = rl.freeze_config(config)
+    cfg = frozen.freeze_config(config)
     self.pretrain_step = jax.jit(lambda s, b: rep_step(s, b, None, cfg), donate_argnums=0)
     self.representation_update = jax.jit(lambda s, b, p: rep_step(s, b, p, cfg), donate_argnums=0)
-    self.ppo_update = jax.jit(lambda s, r: ppo_step(s, r, cfg), donate_argnums=0)
+    self.policy_update = jax.jit(lambda s, r: policy_step(s, r, cfg), donate_argnums=0)
+    self.ppo_update = self.policy_update  # its earlier name, still called by bin/bench_learner.py
     self.act = make_act_fn(deterministic=False)
     self.act_deterministic = make_act_fn(deterministic=True)
 
@@ -298,9 +248,3 @@ def make_act_fn(deterministic: bool = False):
   `carry` (and ActOutput.carry) only for rnn_pred; see `_act`.
   """
   return jax.jit(functools.partial(_act, deterministic=deterministic))
-
-
-def noise_scale(step, total_steps, start: float, end: float) -> jax.Array:
-  """Exploration noise std, linear from `start` to `end` over `total_steps`, as float32 []."""
-  frac = jnp.clip(jnp.asarray(step, jnp.float32) / max(float(total_steps), 1.0), 0.0, 1.0)
-  return jnp.asarray(start + frac * (end - start), jnp.float32)

@@ -8,7 +8,7 @@ pretrain  `train.pretrain_epochs` epochs of `pretrain_step` (L_VAE + L_pred, bat
           resumable at any batch (the epoch's order is drawn from a Generator state kept
           in the checkpoint).
 joint     until `train.total_steps` (Stage 1's steps included): a rollout of
-          `num_envs x rollout_len` steps per seed, added to the replay; `ppo_update` on
+          `num_envs x rollout_len` steps per seed, added to the replay; `policy_update` on
           the latents stored at acting time; then one `representation_update` for every
           `train.rep_every` env steps of the rollout, each on a replay batch and on
           `train.policy_batch` samples of that rollout for the policy term.
@@ -24,7 +24,7 @@ across whole episodes.
 Every seed has its own envs (`run.seeds.train_env_seed`), its own `Actor` (all
 share one jitted act function), replay buffer and numpy Generator, so seed s of a
 multi-seed run is a run of seed s alone. The representation health figures
-(`lfa_jax.analysis.health`, `rep/*`) are logged at the end of Stage 1 and with every evaluation.
+(`lfa_jax.agents.lfa_health`, `rep/*`) are logged at the end of Stage 1 and with every evaluation.
 """
 
 from __future__ import annotations
@@ -45,11 +45,13 @@ from lfa_jax.errors import ConfigError, UsageError
 from lfa_jax.run import evaluation
 from lfa_jax.run import export
 from lfa_jax.run import plan
-from lfa_jax.analysis import health as health_lib
+from lfa_jax.agents import lfa_health
 from lfa_jax.agents import learner as learner_lib
-from lfa_jax.rl import losses
+from lfa_jax.agents import lfa_losses
 from lfa_jax.nets import networks as nets
-from lfa_jax import rl
+from lfa_jax.rl import frozen
+from lfa_jax.rl import schedules
+from lfa_jax.rl.rollout import PPORollout
 from lfa_jax.data.replay import ReplayBuffer
 from lfa_jax.run import loop
 from lfa_jax.run import seeds as seeds_lib
@@ -96,7 +98,7 @@ def check_schedule(config) -> None:
 
 
 def actor_timing_metrics(timing) -> dict:
-  """The metrics.jsonl entries of one rollout's actor timing (`actor.Rollout.timing`)."""
+  """The metrics.jsonl entries of one rollout's actor timing (`actor.ActorRollout.timing`)."""
   return {"time/env_s": float(timing.env_s), "time/act_s": float(timing.act_s),
           "time/actor_wall_s": float(timing.wall_s), "time/learner_wait_s": float(timing.learner_wait_s),
           "time/actor_wait_s": float(timing.actor_wait_s), "actor/restarts": int(timing.restarts)}
@@ -115,10 +117,10 @@ def sample_policy_rows(rng: np.random.Generator, pool, k: int) -> np.ndarray:
   return rng.choice(pool, k, replace=n < k)
 
 
-def rep_batch(pairs) -> losses.RepBatch:
+def rep_batch(pairs) -> lfa_losses.RepBatch:
   """A representation batch of replay pairs (obs, actions, next_obs), every row weighted 1."""
   obs, actions, next_obs = pairs
-  return losses.RepBatch(obs, actions, next_obs, np.ones(obs.shape[0], np.float32))
+  return lfa_losses.RepBatch(obs, actions, next_obs, np.ones(obs.shape[0], np.float32))
 
 
 def policy_x(spec: nets.NetSpec, mu: np.ndarray, zhat: np.ndarray) -> np.ndarray:
@@ -139,7 +141,7 @@ def act_fn(deterministic: bool):
 
 
 # ----------------------------------------------------------------------------- evaluating saved params
-# What `lfa_jax.run.export.Agent` and `lfa_jax.run.evaluate` call for an LFA agent; each baseline
+# What `lfa_jax.run.export.LoadedPolicy` and `lfa_jax.run.evaluate` call for an LFA agent; each baseline
 # module has the same four names (`lfa_jax.agents.stack` holds their shared code).
 
 EVAL_POLICIES = config_lib.EVAL_POLICIES
@@ -153,7 +155,7 @@ def check_evaluation(policy: str, video) -> None:
 
 def evaluate_saved(saved, seeds: Sequence[int], max_steps: int = 100_000, video: Optional[str] = None,
                    seed_set: str = "explicit", policy: str = "greedy") -> dict:
-  """Returns of `saved` (an `export.Agent`: config, params, source) on `seeds`, as a summary dict.
+  """Returns of `saved` (an `export.LoadedPolicy`: config, params, source) on `seeds`, as a summary dict.
 
   `policy` 'greedy' acts on the policy's mode (argmax or mean), 'sample' samples it (keys
   fixed by the first seed), without exploration noise. `video`: an mp4 of episode 0
@@ -179,7 +181,7 @@ def summary_label(summary: dict) -> str:
 
 # ----------------------------------------------------------------------------- the run-length planner
 
-rl_updates = learner_lib.rl_updates  # PPO updates of Stage 2, for `lfa_jax.run.plan.estimate`
+rl_updates = schedules.rl_updates  # PPO updates of Stage 2, for `lfa_jax.run.plan.estimate`
 
 
 def plan_timings(config, repeats: int = 2, envs: bool = True, log=print) -> plan.Timings:
@@ -197,13 +199,13 @@ def plan_timings(config, repeats: int = 2, envs: bool = True, log=print) -> plan
   rng = np.random.default_rng(0)
   B, P, D = int(t.rep_batch), int(t.policy_batch), spec.latent_dim
   frames = lambda n: rng.integers(0, 256, (n, *obs_shape), dtype=np.uint8)
-  rep = losses.RepBatch(frames(B), plan.actions(rng, aspec, (B,)), frames(B), np.ones(B, np.float32))
+  rep = lfa_losses.RepBatch(frames(B), plan.actions(rng, aspec, (B,)), frames(B), np.ones(B, np.float32))
   B1 = config_lib.pretrain_batch(config)  # Stage 1's batch
-  pre = rep if B1 == B else losses.RepBatch(frames(B1), plan.actions(rng, aspec, (B1,)), frames(B1),
-                                            np.ones(B1, np.float32))
-  pol = losses.PolicyObsBatch(frames(P), rng.normal(size=(P, D)).astype(np.float32), plan.actions(rng, aspec, (P,)),
-                              np.full(P, -0.69, np.float32), rng.normal(size=P).astype(np.float32),
-                              rng.normal(size=P).astype(np.float32))
+  pre = rep if B1 == B else lfa_losses.RepBatch(frames(B1), plan.actions(rng, aspec, (B1,)), frames(B1),
+                                                np.ones(B1, np.float32))
+  pol = lfa_losses.PolicyObsBatch(frames(P), rng.normal(size=(P, D)).astype(np.float32),
+                                  plan.actions(rng, aspec, (P,)), np.full(P, -0.69, np.float32),
+                                  rng.normal(size=P).astype(np.float32), rng.normal(size=P).astype(np.float32))
 
   def run(step, *args):
     box["s"], m, *_ = step(box["s"], *args)
@@ -214,12 +216,12 @@ def plan_timings(config, repeats: int = 2, envs: bool = True, log=print) -> plan
   rep_s = plan.median_s(functools.partial(run, learner.representation_update, rep, pol), repeats)
   log(f"  representation_update, batch {B} + policy batch {P}: {1000 * rep_s:.1f} ms")
   T, N = int(t.rollout_len), int(t.num_envs)
-  ro = learner_lib.Rollout(
+  ro = PPORollout(
       x=rng.normal(size=(T, N, spec.policy_input_dim)).astype(np.float32), actions=plan.actions(rng, aspec, (T, N)),
       logp=np.full((T, N), -0.69, np.float32), values=rng.normal(size=(T, N)).astype(np.float32),
       rewards=np.ones((T, N), np.float32), discounts=np.full((T, N), float(config.loss.gamma), np.float32),
       last_value=np.zeros(N, np.float32))
-  ppo_s = plan.median_s(functools.partial(run, learner.ppo_update, ro), repeats)
+  ppo_s = plan.median_s(functools.partial(run, learner.policy_update, ro), repeats)
   log(f"  ppo_update, {T} x {N} rollout, {t.ppo_epochs} epochs x minibatch {t.minibatch}: {1000 * ppo_s:.1f} ms")
   params = box["s"].params
 
@@ -244,11 +246,11 @@ def plan_timings(config, repeats: int = 2, envs: bool = True, log=print) -> plan
   return plan.with_envs(timings, envs, log, measure_envs)
 
 
-def ppo_rollout(config, spec: nets.NetSpec, rollout: actor_lib.Rollout) -> learner_lib.Rollout:
+def ppo_rollout(config, spec: nets.NetSpec, rollout: actor_lib.ActorRollout) -> PPORollout:
   """The learner's view of a rollout: the stored latents as policy input, GAE inputs with scaled rewards."""
   gae_in = actor_lib.rollout_targets(rollout._replace(rewards=rollout.rewards * float(config.loss.reward_scale)),
                                      config.loss.gamma)
-  return learner_lib.Rollout(
+  return PPORollout(
       x=policy_x(spec, rollout.mu, rollout.zhat), actions=rollout.actions, logp=rollout.logp,
       values=rollout.values, rewards=gae_in.rewards, discounts=gae_in.discounts, last_value=rollout.last_value,
       noise_std=rollout.noise_std, mask=gae_in.mask)
@@ -267,7 +269,7 @@ class SeedHost:
         env_fns, act, t.rollout_len, num_workers=t.env_workers, seed=self.seed,
         mode=t.actor_mode, latent_dim=config.net.latent_dim, carry_dim=nets.carry_dim(config))
     self.eval_env_fn = env_fn
-    self.health = health_lib.Monitor(config, env_fn)
+    self.health = lfa_health.Monitor(config, env_fn)
     self.policy_batch = None  # the last representation update's policy-term samples, for rep/grad_norm/*
     self.replay = ReplayBuffer(t.replay_capacity)
     self.rng = seeds_lib.host_rng(self.seed)
@@ -275,12 +277,12 @@ class SeedHost:
     # Stage 1 bookkeeping of this seed's current pre-training epoch (resumable mid-epoch).
     self.host = {"pretrain_epoch_rng": None, "pretrain_sums": {}, "pretrain_n": 0}
 
-  def replay_batch(self, rng: Optional[np.random.Generator] = None) -> losses.RepBatch | losses.SeqRepBatch:
+  def replay_batch(self, rng: Optional[np.random.Generator] = None) -> lfa_losses.RepBatch | lfa_losses.SeqRepBatch:
     """One representation batch: pairs, or sequences of train.bptt transitions for rnn_pred."""
     t = self.config.train
     rng = self.rng if rng is None else rng
     if self.recurrent:
-      return losses.SeqRepBatch(*self.replay.sample_sequences(rng, num_sequences(self.config), t.bptt))
+      return lfa_losses.SeqRepBatch(*self.replay.sample_sequences(rng, num_sequences(self.config), t.bptt))
     return rep_batch(self.replay.sample(rng, t.rep_batch))
 
   def epoch_batches(self):
@@ -289,7 +291,7 @@ class SeedHost:
     batch = config_lib.pretrain_batch(self.config)
     if self.recurrent:
       for seqs in self.replay.iterate_sequence_epoch(self.rng, num_sequences(self.config, batch), t.bptt):
-        yield losses.SeqRepBatch(*seqs)
+        yield lfa_losses.SeqRepBatch(*seqs)
     else:
       for pairs in self.replay.iterate_epoch(self.rng, batch):
         yield rep_batch(pairs)
@@ -305,7 +307,18 @@ class SeedHost:
     self.actor.close()
 
 
-class Agent:
+class LFASteps(seeds_lib.SeedSteps):
+  """LFA's three update steps over the seed axis, the config frozen into each (`frozen.freeze_config`)."""
+
+  def __init__(self, n: int, seed_exec: str, config):
+    super().__init__(n, seed_exec)
+    cfg = frozen.freeze_config(config)
+    self.pretrain_step = self.step(lambda s, b: learner_lib.rep_step(s, b, None, cfg))
+    self.representation_update = self.step(lambda s, b, p: learner_lib.rep_step(s, b, p, cfg))
+    self.policy_update = self.step(lambda s, r: learner_lib.policy_step(s, r, cfg))
+
+
+class LFAAgent:
   """LFA over `seeds` in lockstep (the `lfa_jax.run.loop.Agent` interface)."""
 
   algo = ALGO
@@ -317,12 +330,7 @@ class Agent:
     self.config = config
     self.configs = [seeds_lib.seed_config(config, s) for s in seeds]
     self.n = len(self.configs)
-    cfg = rl.freeze_config(config)
-    self.steps = seeds_lib.SeedSteps(
-        self.n, seed_exec,
-        pretrain_step=lambda s, b: learner_lib.rep_step(s, b, None, cfg),
-        representation_update=lambda s, b, p: learner_lib.rep_step(s, b, p, cfg),
-        ppo_update=lambda s, r: learner_lib.ppo_step(s, r, cfg))
+    self.steps = LFASteps(self.n, seed_exec, config)
     self.act_eval = act_fn(config.eval.get("policy", "greedy") == "greedy")
     self.runs: list[SeedHost] = []
     try:
@@ -505,7 +513,7 @@ class Agent:
 
   def _noise(self, env_steps: int) -> jax.Array:
     t = self.config.train
-    return learner_lib.noise_scale(env_steps, t.total_steps, t.noise_start, t.noise_end)
+    return schedules.noise_scale(env_steps, t.total_steps, t.noise_start, t.noise_end)
 
   def _hand_params(self, state, env_steps: int) -> None:
     for run, params in zip(self.runs, self.params(state)):
@@ -546,7 +554,7 @@ class Agent:
     cfg = self.config
     ro = seeds_lib.np_stack([ppo_rollout(run.config, self.spec, r) for run, r in zip(self.runs, rollouts)])
     tick = time.perf_counter()
-    state, ppo_metrics, (adv, ret) = self.steps.ppo_update(state, ro)
+    state, ppo_metrics, (adv, ret) = self.steps.policy_update(state, ro)
     jax.block_until_ready(ppo_metrics)
     ppo_s = time.perf_counter() - tick
     size = int(np.prod(rollouts[0].rewards.shape))
@@ -557,8 +565,8 @@ class Agent:
     if n_rep:
       adv, ret = np.asarray(adv), np.asarray(ret)
       flat = lambda a: np.asarray(a).reshape(size, *np.shape(a)[2:])
-      flats = [(losses.PolicyObsBatch(flat(r.obs), flat(r.zhat), flat(r.actions), flat(r.logp), flat(adv[i]),
-                                      flat(ret[i]), flat(r.noise_std)), policy_sample_pool(r.crashed))
+      flats = [(lfa_losses.PolicyObsBatch(flat(r.obs), flat(r.zhat), flat(r.actions), flat(r.logp), flat(adv[i]),
+                                          flat(ret[i]), flat(r.noise_std)), policy_sample_pool(r.crashed))
                for i, r in enumerate(rollouts)]
       for _ in range(n_rep):
         batches, pbs = [], []

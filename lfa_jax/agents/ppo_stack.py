@@ -15,7 +15,7 @@ added to the policy's sample; as in LFA, logp is the density of that (unclipped)
 action under the behaviour distribution N(loc, std^2 + noise^2), and the PPO loss
 takes the new logp under the same noise (stored per sample).
 
-The update is `rl.ppo_update`, LFA's PPO update, with the loss `stack_ppo_loss` over
+The update is `rl.ppo.train_on_rollout`, LFA's PPO update, with the loss `stack_ppo_loss` over
 all params: each minibatch's x is its frame stacks, which the encoder turns into the
 policy input inside the loss.
 """
@@ -33,10 +33,13 @@ from flax import struct
 
 from lfa_jax import envs as envs_lib
 from lfa_jax import hardware
-from lfa_jax.agents import learner as learner_lib
-from lfa_jax.rl import losses
 from lfa_jax.nets import networks as nets
-from lfa_jax import rl
+from lfa_jax.rl import frozen
+from lfa_jax.rl import losses
+from lfa_jax.rl import ppo
+from lfa_jax.rl import schedules
+from lfa_jax.rl.optim import make_optimizer
+from lfa_jax.rl.rollout import PPORollout
 from lfa_jax.agents import actor as actor_lib
 from lfa_jax.run import loop
 from lfa_jax.run import plan
@@ -51,7 +54,7 @@ class PPOState:
   params: nets.Params
   opt_state: Any
   key: jax.Array
-  updates: jax.Array         # ppo_update calls applied
+  updates: jax.Array         # PPO updates (`update_step`) applied
   nonfinite_steps: jax.Array  # minibatch steps skipped for a non-finite loss or gradient
 
 
@@ -89,7 +92,7 @@ def features(params: nets.Params, obs: jax.Array) -> jax.Array:
 
 def init_state(key: jax.Array, params: nets.Params, config) -> PPOState:
   zero = lambda: jnp.zeros((), jnp.int32)
-  opt = learner_lib.make_optimizer(config["optim"])
+  opt = make_optimizer(config["optim"])
   return PPOState(params=params, opt_state=opt.init(params), key=key, updates=zero(), nonfinite_steps=zero())
 
 
@@ -108,16 +111,16 @@ def stack_ppo_loss(params: nets.Params, batch: losses.PPOBatch, loss_cfg: Mappin
   return losses.ppo_loss_from_config(params, batch._replace(x=features(params, batch.x)), loss_cfg)
 
 
-def update_step(state: PPOState, rollout: learner_lib.Rollout, config) -> tuple[PPOState, dict]:
-  """One PPO update (`rl.ppo_update` on `stack_ppo_loss`) of all params on a rollout; `config` frozen."""
+def update_step(state: PPOState, rollout: PPORollout, config) -> tuple[PPOState, dict]:
+  """One PPO update (`ppo.train_on_rollout` on `stack_ppo_loss`) of all params on a rollout; `config` frozen."""
   loss_cfg, train_cfg = config["loss"], config["train"]
   key, k_perm = jax.random.split(state.key)
-  frac = learner_lib.lr_fraction(state.updates, config)
-  out = rl.ppo_update(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg),
-                      learner_lib.make_optimizer(config["optim"], frac),
-                      state.params, state.opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
-                      epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"],
-                      target_kl=train_cfg["target_kl"])
+  frac = schedules.lr_fraction(state.updates, config)
+  out = ppo.train_on_rollout(lambda p, mb: stack_ppo_loss(p, mb, loss_cfg),
+                             make_optimizer(config["optim"], frac),
+                             state.params, state.opt_state, k_perm, rollout.x, rollout, lam=loss_cfg["lam"],
+                             epochs=train_cfg["ppo_epochs"], minibatch=train_cfg["minibatch"],
+                             target_kl=train_cfg["target_kl"])
   metrics = dict(out.metrics, **{"ppo/grad_norm": out.grad_norm, "nonfinite": out.skipped,
                                  "ppo/advantage_mean": jnp.mean(out.advantages),
                                  "ppo/lr": config["optim"]["lr"] * frac})
@@ -131,7 +134,7 @@ def make_update(config):
 
   Over a seed axis: `lfa_jax.run.seeds.over_seeds(update_step, n, seed_exec)`, as the agent does.
   """
-  cfg = rl.freeze_config(config)
+  cfg = frozen.freeze_config(config)
   return jax.jit(lambda s, b: update_step(s, b, cfg), donate_argnums=0)
 
 
@@ -177,7 +180,7 @@ def evaluate_saved(saved, seeds: Sequence[int], **kwargs) -> dict:
   return stack.evaluate_saved(act_deterministic, saved, seeds, **kwargs)
 
 
-rl_updates = learner_lib.rl_updates  # PPO updates of the run, for `lfa_jax.run.plan.estimate`
+rl_updates = schedules.rl_updates  # PPO updates of the run, for `lfa_jax.run.plan.estimate`
 
 
 def plan_timings(config, repeats: int = 2, envs: bool = True, log=print) -> plan.Timings:
@@ -191,7 +194,7 @@ def plan_timings(config, repeats: int = 2, envs: bool = True, log=print) -> plan
   rng = np.random.default_rng(0)
   T, N = int(t.rollout_len), int(t.num_envs)
   stacks = lambda *shape: rng.integers(0, 256, (*shape, *obs_shape), dtype=np.uint8)
-  ro = learner_lib.Rollout(
+  ro = PPORollout(
       x=stacks(T, N), actions=plan.actions(rng, aspec, (T, N)), logp=np.full((T, N), -0.69, np.float32),
       values=rng.normal(size=(T, N)).astype(np.float32), rewards=np.ones((T, N), np.float32),
       discounts=np.full((T, N), float(config.loss.gamma), np.float32), last_value=np.zeros(N, np.float32))
@@ -230,7 +233,7 @@ def build_state(config):
   return build(config, stack.stack_obs_shape(config), envs_lib.action_space_of(config))
 
 
-class Agent(stack.StackAgent):
+class PPOStackAgent(stack.StackAgent):
   """ppo_stack over `seeds` in lockstep: a rollout per seed, then one PPO update over the seed axis."""
 
   algo = ALGO
@@ -240,9 +243,9 @@ class Agent(stack.StackAgent):
 
   def _noise(self, env_steps: int) -> jax.Array:
     t = self.config.train
-    return learner_lib.noise_scale(env_steps, t.total_steps, t.noise_start, t.noise_end)
+    return schedules.noise_scale(env_steps, t.total_steps, t.noise_start, t.noise_end)
 
-  def _collect(self, run: stack.StackSeed, params, noise, key) -> learner_lib.Rollout:
+  def _collect(self, run: stack.StackSeed, params, noise, key) -> PPORollout:
     cfg = self.config
     t_len, n = int(cfg.train.rollout_len), int(cfg.train.num_envs)
     gamma, scale = float(cfg.loss.gamma), float(cfg.loss.reward_scale)
@@ -270,8 +273,8 @@ class Agent(stack.StackAgent):
     key, k_last = jax.random.split(key)
     last_value = np.asarray(act(params, run.stacks, noise, k_last).value)
     noise_std = np.full((t_len, n), 0.0 if spec.discrete else noise, np.float32)
-    # LFA's rollout type, its policy input x holding the stacks (u8 [T, N, H, W, kC]).
-    return learner_lib.Rollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
+    # The PPO rollout LFA's update reads too, its policy input x holding the stacks (u8 [T, N, H, W, kC]).
+    return PPORollout(obs, actions, logp, values, rewards, discounts, last_value, noise_std, mask)
 
   def iteration(self, state, env_steps: int):
     tick = time.perf_counter()

@@ -30,8 +30,8 @@ actor step on the updated critics, the temperature step, then the Polyak update
 of the targets. The optimiser is LFA's (AdamW 3e-4, wd 1e-5, clip 1.0) for the
 critic and the actor, plain Adam(optim.lr) for log_alpha. Time-limit truncations
 bootstrap (only `terminated` stops the target); rewards are scaled by
-loss.reward_scale inside the update. The non-finite guard (`rl.all_finite`,
-`rl.keep_if`) covers the whole update: if any of the three losses or gradients is not
+loss.reward_scale inside the update. The non-finite guard (`guard.all_finite`,
+`guard.keep_if`) covers the whole update: if any of the three losses or gradients is not
 finite, none of the steps is applied.
 """
 
@@ -51,9 +51,10 @@ from flax import struct
 
 from lfa_jax import envs as envs_lib
 from lfa_jax import hardware
-from lfa_jax.agents import learner as learner_lib
 from lfa_jax.nets import networks as nets
-from lfa_jax import rl
+from lfa_jax.rl import frozen
+from lfa_jax.rl import guard
+from lfa_jax.rl.optim import make_optimizer
 from lfa_jax.run import loop
 from lfa_jax.run import seeds as seeds_lib
 from lfa_jax.agents import stack
@@ -61,7 +62,6 @@ from lfa_jax.data import framestack
 
 ALGO = "sac_stack"
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-_LOG_2PI = math.log(2 * math.pi)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +183,7 @@ def squash(u: jax.Array, low, high) -> jax.Array:
 
 def squashed_log_prob(mean: jax.Array, log_std: jax.Array, u: jax.Array, low, high) -> jax.Array:
   """log density of a = squash(u) for u ~ N(mean, exp(log_std)^2), in the action's units: [B]."""
-  gauss = jnp.sum(-0.5 * ((u - mean) * jnp.exp(-log_std)) ** 2 - log_std - 0.5 * _LOG_2PI, axis=-1)
+  gauss = jnp.sum(-0.5 * ((u - mean) * jnp.exp(-log_std)) ** 2 - log_std - 0.5 * nets.LOG_2PI, axis=-1)
   half_range = jnp.broadcast_to(0.5 * (jnp.asarray(high, jnp.float32) - jnp.asarray(low, jnp.float32)), u.shape)
   # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2 u)), stable for large |u|.
   log_dtanh = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
@@ -275,7 +275,7 @@ def alpha_loss(log_alpha: jax.Array, entropy: jax.Array, target: float) -> jax.A
 
 
 def _optimizers(config):
-  return learner_lib.make_optimizer(config["optim"]), optax.adam(config["optim"]["lr"])
+  return make_optimizer(config["optim"]), optax.adam(config["optim"]["lr"])
 
 
 def init_state(key: jax.Array, params: SACParams, config) -> SACState:
@@ -295,7 +295,7 @@ def build(config, obs_shape, action_space) -> SACState:
 
 
 def update_step(state: SACState, batch: framestack.Transitions, config) -> tuple[SACState, dict]:
-  """One SAC update on a batch of transitions (see the module docstring); `config` frozen (`rl.freeze_config`)."""
+  """One SAC update on a batch of transitions (see the module docstring); `config` frozen (`frozen.freeze_config`)."""
   sac, loss_cfg = config["sac"], config["loss"]
   opt, alpha_opt = _optimizers(config)
   params = state.params
@@ -321,11 +321,11 @@ def update_step(state: SACState, batch: framestack.Transitions, config) -> tuple
   new = new.replace(target_encoder=polyak(params.target_encoder, new.encoder, tau),
                     target_critic=polyak(params.target_critic, new.critic, tau))
 
-  ok = rl.all_finite(c_loss, a_loss, al_loss, c_grads, a_grads, al_grad)
-  opt_states = rl.keep_if(ok, (critic_opt_state, actor_opt_state, alpha_opt_state),
-                          (state.critic_opt_state, state.actor_opt_state, state.alpha_opt_state))
+  ok = guard.all_finite(c_loss, a_loss, al_loss, c_grads, a_grads, al_grad)
+  opt_states = guard.keep_if(ok, (critic_opt_state, actor_opt_state, alpha_opt_state),
+                             (state.critic_opt_state, state.actor_opt_state, state.alpha_opt_state))
   bad = 1 - ok.astype(jnp.int32)
-  new_state = state.replace(params=rl.keep_if(ok, new, params), critic_opt_state=opt_states[0],
+  new_state = state.replace(params=guard.keep_if(ok, new, params), critic_opt_state=opt_states[0],
                             actor_opt_state=opt_states[1], alpha_opt_state=opt_states[2], key=key,
                             updates=state.updates + ok.astype(jnp.int32), nonfinite_steps=state.nonfinite_steps + bad)
   metrics = dict(c_metrics, **a_metrics, **{"sac/alpha": jnp.exp(new_state.params.log_alpha),
@@ -339,7 +339,7 @@ def make_update(config):
 
   Over a seed axis: `lfa_jax.run.seeds.over_seeds(update_step, n, seed_exec)`, as the agent does.
   """
-  cfg = rl.freeze_config(config)
+  cfg = frozen.freeze_config(config)
   return jax.jit(lambda s, b: update_step(s, b, cfg), donate_argnums=0)
 
 
@@ -398,7 +398,7 @@ def build_state(config):
   return build(config, stack.stack_obs_shape(config), envs_lib.action_space_of(config))
 
 
-class Agent(stack.StackAgent):
+class SACStackAgent(stack.StackAgent):
   """sac_stack over `seeds` in lockstep: every vector step of every seed goes to its replay, and each
   update it owes serves all seeds at once."""
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from lfa_jax import envs as envs_lib
 from lfa_jax import hardware
-from lfa_jax import rl
+from lfa_jax.rl import frozen
 from lfa_jax.errors import UsageError
 from lfa_jax.run import evaluation
 from lfa_jax.nets import networks as nets
@@ -32,7 +32,7 @@ from lfa_jax.run import seeds as seeds_lib
 from lfa_jax.envs.vector import VectorEnv
 
 
-# What `lfa_jax.run.export.Agent` and `lfa_jax.run.evaluate` call for a frame-stack baseline (each
+# What `lfa_jax.run.export.LoadedPolicy` and `lfa_jax.run.evaluate` call for a frame-stack baseline (each
 # baseline module binds its own `act_deterministic`): the greedy policy, no video.
 EVAL_POLICIES = ("greedy",)
 
@@ -47,7 +47,8 @@ def check_evaluation(algo: str, policy: str, video) -> None:
 
 def evaluate_saved(act_deterministic, saved, seeds: Sequence[int], max_steps: int = 100_000, video=None,
                    seed_set: str = "explicit", policy: str = "greedy") -> dict:
-  """Deterministic returns of `saved` (an `export.Agent`: config, params, source) on `seeds`, as a summary dict."""
+  """Deterministic returns of `saved` (an `export.LoadedPolicy`: config, params, source) on `seeds`, as a
+  summary dict."""
   config = saved.config
   check_evaluation(config.algo, policy, video)
   spec = nets.ActionSpec.from_space(envs_lib.action_space_of(config))
@@ -175,6 +176,15 @@ def make_seeds(configs: Sequence) -> list[StackSeed]:
   return out
 
 
+class StackSteps(seeds_lib.SeedSteps):
+  """A frame-stack agent's one update step over the seed axis, the config frozen into it (`frozen.freeze_config`)."""
+
+  def __init__(self, n: int, seed_exec: str, update_step, config):
+    super().__init__(n, seed_exec)
+    cfg = frozen.freeze_config(config)
+    self.update = self.step(lambda s, b: update_step(s, b, cfg))
+
+
 class StackAgent:
   """What both frame-stack agents are in the training loop (`lfa_jax.run.loop.Agent`): one stage,
   `train`, of `iteration` steps; each seed's `StackSeed`; greedy evaluation on the stacks.
@@ -194,9 +204,7 @@ class StackAgent:
     self.config = config
     self.configs = [seeds_lib.seed_config(config, s) for s in seeds]
     self.n = len(self.configs)
-    cfg = rl.freeze_config(config)
-    step = type(self).update_step
-    self.steps = seeds_lib.SeedSteps(self.n, seed_exec, update=lambda s, b: step(s, b, cfg))
+    self.steps = StackSteps(self.n, seed_exec, type(self).update_step, config)
     self.runs = make_seeds(self.configs)
     self.host = {"iterations": 0}
 

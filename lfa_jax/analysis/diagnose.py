@@ -11,7 +11,7 @@ base config) with `pretrain_step` for a number of updates on the same random-pol
 measures every setting on the same held-out frames every few updates: one row per
 measurement, printed and written as JSON.
 
-`lfa_jax.analysis.health` defines every figure.
+`lfa_jax.agents.lfa_health` defines every figure.
 """
 
 from __future__ import annotations
@@ -25,17 +25,17 @@ import numpy as np
 
 from lfa_jax import config as config_lib
 from lfa_jax import envs as envs_lib
-from lfa_jax.analysis import health
+from lfa_jax.agents import lfa_health
 from lfa_jax.errors import UsageError
 from lfa_jax.nets import networks as nets
-from lfa_jax.rl import losses
+from lfa_jax.agents import lfa_losses
 from lfa_jax.run import plan
 from lfa_jax.run import seeds as seeds_lib
 
 SUMMARY = ("kl_total", "active_units", "gap_closed_mu", "gap_closed_sample", "pixel_r2_mu", "pixel_r2_sample",
            "pred_vs_copy", "nll_mean_frame", "nll_floor", "nll_recon_mu", "nll_recon_sample")
 # What a user can get wrong here besides lfa_jax.cli's USER_ERRORS: a workdir whose agent has no decoder.
-USER_ERRORS = (health.HealthError,)
+USER_ERRORS = (lfa_health.HealthError,)
 
 
 def workdir_health(workdir, step: Optional[int] = None, frames: int = 1024, out: Optional[str] = None,
@@ -54,7 +54,7 @@ def workdir_health(workdir, step: Optional[int] = None, frames: int = 1024, out:
                      f"{ceiling_frames}")
   figures, params, held = saved_health(workdir, step, frames)
   if grid:
-    health.write_grid(params, held, grid)
+    lfa_health.write_grid(params, held, grid)
   print(f"{figures['source']}: {figures['frames']} held-out frames of {figures['env']}")
   for k in SUMMARY:
     v = figures[k]
@@ -84,10 +84,10 @@ def setting(base, spec: str):
   return name, plan.apply_overrides(base.copy_and_resolve_references(), list(filter(None, overrides.split(","))))
 
 
-def training_seed_frames(config, frames: int) -> health.HeldOut:
+def training_seed_frames(config, frames: int) -> lfa_health.HeldOut:
   """`frames` random-policy frames of `config`'s envs on its training env seeds (one env per train.num_envs)."""
   seeds = [seeds_lib.train_env_seed(config, i) for i in range(int(config.train.num_envs))]
-  return health.collect_frames(envs_lib.make_env_fn(config), seeds, frames)
+  return lfa_health.collect_frames(envs_lib.make_env_fn(config), seeds, frames)
 
 
 def frames_for(config, train_frames: int, held_frames: int, cache: Optional[str] = None):
@@ -95,13 +95,14 @@ def frames_for(config, train_frames: int, held_frames: int, cache: Optional[str]
   if cache:
     try:
       z = np.load(cache)
-      return (health.HeldOut(z["tr_obs"], z["tr_actions"], z["tr_successor"]),
-              health.HeldOut(z["ho_obs"], z["ho_actions"], z["ho_successor"]))
+      return (lfa_health.HeldOut(z["tr_obs"], z["tr_actions"], z["tr_successor"]),
+              lfa_health.HeldOut(z["ho_obs"], z["ho_actions"], z["ho_successor"]))
     except FileNotFoundError:
       pass
   train = training_seed_frames(config, train_frames)
-  held = health.collect_frames(envs_lib.make_env_fn(config), health.health_seeds(config.seed, int(config.train.num_envs)),
-                               held_frames)
+  held = lfa_health.collect_frames(envs_lib.make_env_fn(config),
+                                   lfa_health.health_seeds(config.seed, int(config.train.num_envs)),
+                                   held_frames)
   if cache:
     np.savez(cache, tr_obs=train.obs, tr_actions=train.actions, tr_successor=train.successor,
              ho_obs=held.obs, ho_actions=held.actions, ho_successor=held.successor)
@@ -125,8 +126,8 @@ def stage1_levers(base, settings: Sequence[str], updates: int = 300, every: int 
       if u % every == 0 or u == updates:
         jax.block_until_ready(m)
         train_s = time.perf_counter() - t0
-        fig = health.measure(state.params, held, config.loss.recon, float(config.loss.recon_sigma))
-        norms = health.term_grad_norms(state.params, batch, None, jax.random.PRNGKey(1), config.loss)
+        fig = lfa_health.measure(state.params, held, config.loss.recon, float(config.loss.recon_sigma))
+        norms = lfa_health.term_grad_norms(state.params, batch, None, jax.random.PRNGKey(1), config.loss)
         row = {"setting": name, "updates": u, "train_s": train_s, **{k: v for k, v in fig.items()
                                                                      if not isinstance(v, list)}, **norms}
         rows.append(row)
@@ -142,7 +143,7 @@ def stage1_levers(base, settings: Sequence[str], updates: int = 300, every: int 
   return rows
 
 
-def pretrain_on_frames(config, frames: health.HeldOut, updates: int, seed: int = 0):
+def pretrain_on_frames(config, frames: lfa_health.HeldOut, updates: int, seed: int = 0):
   """Stage 1 from scratch on `frames`: yields (update, state, metrics, batch) after each pre-training update.
 
   A fresh train state for `config` takes `updates` `pretrain_step`s, each on
@@ -159,22 +160,23 @@ def pretrain_on_frames(config, frames: health.HeldOut, updates: int, seed: int =
   batch_size = config_lib.pretrain_batch(config)
   for u in range(1, int(updates) + 1):
     idx = rng.choice(pairs, batch_size, replace=False)
-    batch = losses.RepBatch(frames.obs[idx], frames.actions[idx], frames.obs[idx + 1], np.ones(len(idx), np.float32))
+    batch = lfa_losses.RepBatch(frames.obs[idx], frames.actions[idx], frames.obs[idx + 1],
+                                np.ones(len(idx), np.float32))
     state, metrics = step(state, batch)
     yield u, state, metrics, batch
 
 
-def saved_health(path, step: Optional[int] = None, frames: int = 1024) -> tuple[dict, nets.Params, health.HeldOut]:
+def saved_health(path, step: Optional[int] = None, frames: int = 1024) -> tuple[dict, nets.Params, lfa_health.HeldOut]:
   """Health figures of a training workdir or an exported folder (best checkpoint, else latest, else `step`)."""
   from lfa_jax.run import checkpoint as ckpt_lib
   from lfa_jax import agents
   from lfa_jax.run import export
   config = ckpt_lib.load_config(path)
   if config.get("algo", "lfa") != "lfa":
-    raise health.HealthError(f"{path} holds a {config.algo!r} agent, which has no decoder: representation "
-                             f"health is defined for the LFA agent only")
+    raise lfa_health.HealthError(f"{path} holds a {config.algo!r} agent, which has no decoder: representation "
+                                 f"health is defined for the LFA agent only")
   agent = export.load_agent(agents, path, step)
-  held = health.held_out_for(agent.config, frames)
-  figures = health.measure(agent.params, held, agent.config.loss.recon, float(agent.config.loss.recon_sigma))
+  held = lfa_health.held_out_for(agent.config, frames)
+  figures = lfa_health.measure(agent.params, held, agent.config.loss.recon, float(agent.config.loss.recon_sigma))
   figures.update(source=agent.source, env=agent.config.env_name)
   return figures, agent.params, held

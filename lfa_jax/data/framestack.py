@@ -128,7 +128,8 @@ class StackReplay:
     self.pos[s] = (j + 1) % self.slots
     self.count[s] = min(self.count[s] + 1, self.slots)
 
-  def _last(self, s: int) -> int:
+  def last_slot(self, s: int) -> int:
+    """The slot of stream s written last."""
     return int((self.pos[s] - 1) % self.slots)
 
   def start(self, obs: np.ndarray) -> None:
@@ -147,7 +148,7 @@ class StackReplay:
     if not self._started:
       raise RuntimeError("call start(obs) before add()")
     for s in range(self.num_streams):
-      j = self._last(s)
+      j = self.last_slot(s)
       if crashed[s]:  # the action was never applied: no transition, a fresh episode
         self._write(s, obs[s], True)
         continue
@@ -192,7 +193,7 @@ class StackReplay:
       target[...] = value
     # The envs start new episodes on resume; the last slot of each stream has no successor.
     for s in range(self.num_streams):
-      self.valid[s, self._last(s)] = False
+      self.valid[s, self.last_slot(s)] = False
 
 
 class StackPolicy:

@@ -33,6 +33,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from lfa_jax.envs.seeding import FirstResetSeed
+
 LEFT, RIGHT = 0, 1
 
 
@@ -123,7 +125,7 @@ class MovingSquareEnv(gym.Env):
     self.image_size = image_size
     self._track = track
     self._row = (image_size - square_size) // 2
-    self._pending_seed = seed
+    self._first_seed = FirstResetSeed(seed)
     self._u = 0
     self._t = 0
     self.observation_space = gym.spaces.Box(0, 255, (image_size, image_size, 1), np.uint8)
@@ -142,10 +144,7 @@ class MovingSquareEnv(gym.Env):
 
   def reset(self, *, seed: int | None = None,
             options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-    if seed is None:
-      seed = self._pending_seed
-    self._pending_seed = None  # any reset uses up the constructor's seed, so a later unseeded one continues the stream
-    super().reset(seed=seed)
+    super().reset(seed=self._first_seed.take(seed))
     self._u = int(self.np_random.integers(2 * self._track))
     self._t = 0
     return self._obs(), {}

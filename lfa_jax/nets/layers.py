@@ -90,8 +90,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+# The conv implementations are the values of net.conv_impl (`config.CONV_IMPLS`); `IMPLS` here.
+from lfa_jax.config import CONV_IMPLS as IMPLS
+
 _DN = ("NHWC", "HWIO", "NHWC")
-IMPLS = ("flax", "matmul", "gemm")
 DEFAULT_IMPL = "gemm"
 _F32 = jnp.float32
 

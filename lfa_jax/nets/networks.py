@@ -36,7 +36,8 @@ from lfa_jax import config as config_lib
 from lfa_jax import hardware
 from lfa_jax.nets.layers import ConvDown, ConvUp
 
-_LOG_2PI = float(np.log(2 * np.pi))
+# log(2 pi), the normalising constant of a Gaussian log-density (also the SAC and VAE likelihoods).
+LOG_2PI = float(np.log(2 * np.pi))
 # LSTM layers of the rnn_pred predictor (a 2-layer LSTM).
 LSTM_LAYERS = 2
 
@@ -546,7 +547,7 @@ def log_prob(dist: PolicyDist, action: jax.Array, noise_std: jax.Array | float |
     noise = noise[:, None] if noise.ndim == 1 else noise  # [B] -> [B, 1]
     log_std = 0.5 * jnp.log(jnp.exp(2.0 * log_std) + noise ** 2)
   z = (action - dist.loc) * jnp.exp(-log_std)
-  return jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * _LOG_2PI, axis=-1)
+  return jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * LOG_2PI, axis=-1)
 
 
 def entropy(dist: PolicyDist) -> jax.Array:
@@ -554,7 +555,7 @@ def entropy(dist: PolicyDist) -> jax.Array:
   if dist.discrete:
     logp = jax.nn.log_softmax(dist.loc)
     return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
-  return jnp.broadcast_to(jnp.sum(dist.log_std + 0.5 * (1.0 + _LOG_2PI)), dist.loc.shape[:1])
+  return jnp.broadcast_to(jnp.sum(dist.log_std + 0.5 * (1.0 + LOG_2PI)), dist.loc.shape[:1])
 
 
 def mode(dist: PolicyDist) -> jax.Array:

@@ -30,9 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lfa_jax.config import SEED_EXECS
 from lfa_jax.errors import UsageError
 
-SEED_EXECS = ("vmap", "map", "loop")
 # Offsets that keep a seed's host Generator and acting keys apart from its network-init key.
 _HOST_RNG_OFFSET = 7919
 _ACTOR_KEY_OFFSET = 104729
@@ -163,26 +163,41 @@ def over_seeds(step: Callable, n: int, seed_exec: str) -> Callable:
   return loop
 
 
-class SeedSteps:
-  """Named update steps over the seed axis: `SeedSteps(n, seed_exec, update=fn, ...)`; call
-  `steps.update(states, *args, active=None)`. Every step is `over_seeds` of a single-seed step."""
+class SeedStep:
+  """One single-seed step over the seed axis (`over_seeds`): `step(states, *args, active=None)`.
 
-  def __init__(self, n: int, seed_exec: str, **steps: Callable):
+  `active` bool[n] (None: every seed) picks the seeds that step; the others keep their state.
+  """
+
+  def __init__(self, fn: Callable, n: int, seed_exec: str):
+    self.n = int(n)
+    self._over_seeds = over_seeds(fn, self.n, seed_exec)
+
+  def __call__(self, states, *args, active=None):
+    return self._over_seeds(states, active_mask(self.n, active), *args)
+
+
+def active_mask(n: int, active=None) -> np.ndarray:
+  """`active` as bool[n]; None is every seed. Raises ValueError on another shape."""
+  if active is None:
+    return np.ones(n, bool)
+  active = np.asarray(active, bool)
+  if active.shape != (n,):
+    raise ValueError(f"active must be bool[{n}], got shape {active.shape}")
+  return active
+
+
+class SeedSteps:
+  """An agent's update steps over the seed axis. An agent subclasses it and sets each of its steps
+  as an attribute, `self.update = self.step(fn)` (a `SeedStep` of the single-seed `fn`)."""
+
+  def __init__(self, n: int, seed_exec: str):
     self.n = int(n)
     self.seed_exec = resolve_seed_exec(seed_exec)
-    self._steps = {name: over_seeds(fn, self.n, self.seed_exec) for name, fn in steps.items()}
+
+  def step(self, fn: Callable) -> SeedStep:
+    """`fn(state, *args) -> (state, *outs)` of one seed as a step over this agent's seeds."""
+    return SeedStep(fn, self.n, self.seed_exec)
 
   def active(self, active=None) -> np.ndarray:
-    if active is None:
-      return np.ones(self.n, bool)
-    active = np.asarray(active, bool)
-    if active.shape != (self.n,):
-      raise ValueError(f"active must be bool[{self.n}], got shape {active.shape}")
-    return active
-
-  def __getattr__(self, name: str):
-    steps = self.__dict__.get("_steps", {})
-    if name not in steps:
-      raise AttributeError(name)
-    fn = steps[name]
-    return lambda states, *args, active=None: fn(states, self.active(active), *args)
+    return active_mask(self.n, active)

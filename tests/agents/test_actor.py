@@ -15,9 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lfa_jax.agents.actor import Actor, ActOutput, Rollout, rollout_targets
+from lfa_jax.agents.actor import Actor, ActOutput, ActorRollout, rollout_targets
 from lfa_jax.data.replay import ReplayBuffer
 from lfa_jax.envs.vector import CountingEnv, VectorEnv
+from lfa_jax.rl import losses
 
 D = 4  # latent width of the stand-in act_fn
 
@@ -69,7 +70,7 @@ def decode(obs):
   return flat[..., 0], flat[..., 1], flat[..., 2], flat[..., 3]
 
 
-def check_transitions(r: Rollout, executed=None):
+def check_transitions(r: ActorRollout, executed=None):
   """Every step's successor is the next frame of its episode, or a fresh episode after an end."""
   env, ep, t, last = decode(r.obs)
   executed = r.actions if executed is None else executed
@@ -364,6 +365,9 @@ def test_random_mode_is_seeded_and_policy_acting_starts_fresh():
   chex.assert_shape([rr.obs], (4, 3, 8, 8, 1))
   chex.assert_shape([rr.actions, rr.rewards], (4, 3))
   assert set(np.unique(rr.actions)) <= {0, 1, 2}
+  # One rollout type: a random rollout leaves the policy's fields empty, a policy rollout fills them.
+  assert all(getattr(rr, f) is None for f in ("logp", "values", "mu", "zhat", "last_value", "env_actions"))
+  assert all(getattr(r, f) is not None for f in ("logp", "values", "mu", "zhat", "last_value", "env_actions"))
   np.testing.assert_array_equal(rr2.obs[0], rr.last_obs)
   env, ep, t, last = decode(np.concatenate([rr.obs[1:], rr.last_obs[None]]))
   cont = ~(rr.terminated | rr.truncated)
@@ -407,13 +411,13 @@ def _scripted_rollout(crashed_at=2, gamma=0.9):
   is_first = z(bool)
   is_first[0] = True
   is_first[crashed_at + 1] = True
-  return Rollout(obs=np.zeros((T, N, 2, 2, 1), np.uint8), actions=np.zeros((T, N), np.int32), rewards=rewards,
-                 terminated=z(bool), truncated=crashed.copy(), is_first=is_first, crashed=crashed, logp=z(),
-                 values=values, mu=np.zeros((T, N, D), np.float32), zhat=np.zeros((T, N, D), np.float32),
-                 final_values=final_values, last_value=np.full((N,), 6.0, np.float32),
-                 last_obs=np.zeros((N, 2, 2, 1), np.uint8), start_prev_mu=np.zeros((N, D), np.float32),
-                 start_prev_action=np.zeros((N,), np.int32), episode_return=z(), episode_length=z(np.int32),
-                 timing=None, env_actions=np.zeros((T, N), np.int32), noise_std=z())
+  return ActorRollout(obs=np.zeros((T, N, 2, 2, 1), np.uint8), actions=np.zeros((T, N), np.int32), rewards=rewards,
+                      terminated=z(bool), truncated=crashed.copy(), is_first=is_first, crashed=crashed, logp=z(),
+                      values=values, mu=np.zeros((T, N, D), np.float32), zhat=np.zeros((T, N, D), np.float32),
+                      final_values=final_values, last_value=np.full((N,), 6.0, np.float32),
+                      last_obs=np.zeros((N, 2, 2, 1), np.uint8), start_prev_mu=np.zeros((N, D), np.float32),
+                      start_prev_action=np.zeros((N,), np.int32), episode_return=z(), episode_length=z(np.int32),
+                      timing=None, env_actions=np.zeros((T, N), np.int32), noise_std=z())
 
 
 def test_a_crashed_step_has_no_advantage_and_is_masked_out():
@@ -431,7 +435,6 @@ def test_a_crashed_step_has_no_advantage_and_is_masked_out():
 
 
 def test_ppo_leaves_masked_samples_out_of_every_term(small_params, batches, action_specs):
-  from lfa_jax.rl import losses
   spec = action_specs["discrete"]
   params = small_params["discrete"]
   m = 8
@@ -463,7 +466,7 @@ def test_ppo_update_ignores_what_a_masked_step_holds(learners, fresh_state, batc
   for garbage in (0.0, 50.0):
     x = np.array(ro.x, copy=True)
     x[3, 1] += garbage  # its policy input: only the loss reads it
-    state, _, _ = learner.ppo_update(fresh_state("discrete"), ro._replace(x=x, mask=mask))
+    state, _, _ = learner.policy_update(fresh_state("discrete"), ro._replace(x=x, mask=mask))
     outs.append(host_copy(state.params.actor))
   for a, b in zip(jax.tree_util.tree_leaves(outs[0]), jax.tree_util.tree_leaves(outs[1])):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

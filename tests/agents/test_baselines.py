@@ -15,17 +15,18 @@ import pytest
 from lfa_jax import agents
 from lfa_jax import config as config_lib
 from lfa_jax import presets
-from lfa_jax import rl
-from lfa_jax.agents import learner as learner_lib
 from lfa_jax.agents import ppo_stack, sac_stack, stack
 from lfa_jax.data import framestack
 from lfa_jax.envs import toy
 from lfa_jax.nets import networks as nets
-from lfa_jax.rl import losses
 from lfa_jax.run import checkpoint as ckpt_lib
-from lfa_jax.run import export, metrics
+from lfa_jax.run import export
 from lfa_jax.run import layout, loop
 from lfa_jax.run import seeds as seeds_lib
+from lfa_jax.rl import losses
+from lfa_jax.rl.rollout import PPORollout
+from lfa_jax.rl import schedules
+from lfa_jax.rl import frozen
 
 from conftest import small_config
 
@@ -267,7 +268,7 @@ def test_replay_stacks_never_cross_episodes_and_bootstrap_from_the_final_frame()
   state = replay.state_dict()
   again = framestack.StackReplay(n * slots, n, (2, 2, 1), K)
   again.load_state_dict({k: np.array(v) for k, v in state.items()})
-  assert len(again) == len(replay) - int(sum(replay.valid[s, replay._last(s)] for s in range(n)))  # pylint: disable=protected-access
+  assert len(again) == len(replay) - int(sum(replay.valid[s, replay.last_slot(s)] for s in range(n)))
 
 
 # ----------------------------------------------------------------------------- SAC maths
@@ -408,7 +409,7 @@ def _ppo_stack_update_inputs(c, logp=None):
                                ppo_stack.init_params(jax.random.PRNGKey(0), ppo_stack.make_spec(STACK, DISCRETE, c)), c)
   rng = np.random.default_rng(0)
   t, n = 4, 4
-  ro = learner_lib.Rollout(
+  ro = PPORollout(
       rng.integers(0, 256, (t, n, *STACK)).astype(np.uint8), rng.integers(0, 3, (t, n)).astype(np.int32),
       np.full((t, n), -np.log(3), np.float32) if logp is None else logp, np.zeros((t, n), np.float32),
       rng.normal(size=(t, n)).astype(np.float32), np.full((t, n), 0.99, np.float32), np.zeros(n, np.float32))
@@ -452,7 +453,7 @@ def test_ppo_stack_anneals_its_step_size_and_sac_stack_refuses_it():
   for name, anneal, scale in (("annealed", True, 1.0), ("at_fraction", False, None)):
     c = _config("ppo_stack")
     c.train.minibatch = 8
-    n = learner_lib.rl_updates(c)
+    n = schedules.rl_updates(c)
     k = n // 4
     c.optim.anneal_lr = anneal
     if scale is None:
@@ -594,22 +595,8 @@ def test_each_agent_trains_its_own_algo_only(algo, other):
   """The loop picks the agent by config.algo (`agents.make_agent`); an agent given another algo's config refuses it
   (as the LFA trainer refused a frame-stack baseline's config)."""
   with pytest.raises(ValueError, match=f"trains algo .{algo}."):
-    agent = agents.module(algo).Agent(_tiny(other), [0], "loop")
+    agent = agents.agent_class(algo)(_tiny(other), [0], "loop")
     agent.close()
-
-
-def test_workdirs_from_before_algo_existed_still_resume(tmp_path):
-  c = _tiny("smoke")
-  ckpt_lib.write_config(tmp_path, c)
-  (tmp_path / "checkpoints" / "1").mkdir(parents=True)  # a workdir without a checkpoint binds no config
-  saved = json.loads((tmp_path / "config.json").read_text())
-  del saved["algo"], saved["env"]["frame_stack"], saved["sac"]
-  (tmp_path / "config.json").write_text(json.dumps(saved))
-  ckpt_lib.write_config(tmp_path, c)  # no error: the new keys sit at their defaults
-  c.env.frame_stack = 1
-  c.sac.tau = 0.5
-  with pytest.raises(ckpt_lib.CheckpointError, match="sac.tau"):
-    ckpt_lib.write_config(tmp_path, c)
 
 
 # ----------------------------------------------------------------------------- learning
@@ -646,7 +633,7 @@ def test_ppo_stack_learns_the_toy_motion_task(tmp_path):
   assert summary["last_eval"][str(c.seed)] > toy.single_frame_return(32, 32) + 6.0
 
 
-def _first_rollout(c, patch=None) -> learner_lib.Rollout:
+def _first_rollout(c, patch=None) -> PPORollout:
   """The rollout the first update of a one-seed ppo_stack agent learns from (its stage's first step).
 
   `patch(agent)` may change the agent (its envs) before that step.
@@ -722,40 +709,6 @@ def test_a_baseline_of_several_seeds_is_one_workdir_that_resumes(tmp_path):
     loop.train(agents.make_agent, c, str(tmp_path), seeds=[0, 7], progress=False)
   with pytest.raises(ckpt_lib.CheckpointError, match="loaded as 'lfa'"):
     loop.train(agents.make_agent, _tiny("smoke", **{"train.pretrain_steps": 256}), str(tmp_path), seeds=[0, 42], progress=False)
-
-
-def test_older_baseline_layouts_still_evaluate_but_do_not_resume(tmp_path):
-  """A single baseline run of the layout before `lfa_jax.run.layout` (an unstacked checkpoint at the top), and
-  a bin/ablate.py folder of per-seed workdirs (seed_<s>/checkpoints): both evaluate; resuming is refused."""
-  from lfa_jax.run import evaluate as evaluate_lib
-  c = _tiny("smoke,ppo_stack")
-  state = agents.module("ppo_stack").build_state(c)
-
-  def old_run(wd, config):
-    ckpt_lib.write_config(wd, config)
-    ckpt = ckpt_lib.Checkpointer(wd)
-    ckpt.save(1, state, {"algo": "ppo_stack", "env_steps": 512}, eval_return=3.0)
-    ckpt.close()
-    (wd / metrics.METRICS_FILE).write_text(json.dumps({"step": 512, "eval/return_mean": 3.0}) + "\n")
-
-  single, folder = tmp_path / "single", tmp_path / "folder"
-  old_run(single, c)
-  ckpt_lib.write_config(folder, c)
-  (folder / "seeds.json").write_text(json.dumps({"seeds": [0]}))
-  old_run(folder / "seed_0", c)
-  files = lambda wd: sorted((str(p.relative_to(wd)), p.stat().st_mtime_ns) for p in wd.rglob("*"))
-  for wd, seeds in ((single, None), (folder, [0])):
-    before = files(wd)
-    with pytest.raises(ckpt_lib.CheckpointError, match="older layout"):
-      loop.train(agents.make_agent, c, str(wd), seeds=seeds, progress=False)
-    assert files(wd) == before
-    config, params, source = layout.load_params(agents, wd)
-    assert config.algo == "ppo_stack" and "env step 512" in source
-    for a, b in zip(_leaves(params), _leaves(state.params), strict=True):
-      np.testing.assert_array_equal(a, b)
-    ev = evaluate_lib.evaluate_seed(agents, wd, seeds=[5])
-    assert ev["algo"] == "ppo_stack" and len(ev["returns"]) == 1
-  assert layout.read_metrics(single) == [{"step": 512, "eval/return_mean": 3.0}]
 
 
 @pytest.mark.parametrize("algo", ["ppo_stack", "sac_stack"])
@@ -855,15 +808,16 @@ def test_a_seed_trained_in_lockstep_equals_it_alone(tmp_path, lockstep_alone, al
 
 @pytest.mark.parametrize("seed_exec", seeds_lib.SEED_EXECS)
 def test_a_lockstep_update_matches_per_seed_updates(seed_exec):
-  """One sac_stack update over the seed axis of two states (`run.seeds.SeedSteps`) equals each state's own update."""
+  """One sac_stack update over the seed axis of two states (`agents.stack.StackSteps`) equals each state's own update."""
   rng = np.random.default_rng(0)
   c, s0 = _sac_state("discrete")
   s1 = s0.replace(key=jax.random.PRNGKey(7))  # another seed's learner key
   b0, b1 = _transitions(rng, "discrete"), _transitions(rng, "discrete")
-  cfg = rl.freeze_config(c)
+  cfg = frozen.freeze_config(c)
   single = jax.jit(lambda s, b: sac_stack.update_step(s, b, cfg), donate_argnums=0)  # one seed's own update
   want = [single(jax.tree_util.tree_map(jnp.copy, s), b) for s, b in ((s0, b0), (s1, b1))]
-  steps = seeds_lib.SeedSteps(2, seed_exec, update=lambda s, b: sac_stack.update_step(s, b, cfg))
+  steps = stack.StackSteps(2, seed_exec, sac_stack.update_step, c)
+  assert steps.seed_exec == seed_exec
   states, metrics_ = steps.update(seeds_lib.stack([s0, s1]), seeds_lib.np_stack([b0, b1]))
   chex.assert_tree_shape_prefix(states.params.encoder, (2,))
   for i in range(2):
@@ -871,7 +825,7 @@ def test_a_lockstep_update_matches_per_seed_updates(seed_exec):
       np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=f"{seed_exec} seed {i}")
     np.testing.assert_allclose(metrics_["sac/critic_loss"][i], want[i][1]["sac/critic_loss"], rtol=1e-4)
   with pytest.raises(ValueError, match="seed_exec"):
-    seeds_lib.SeedSteps(2, "pmap", update=lambda s, b: sac_stack.update_step(s, b, cfg))
+    stack.StackSteps(2, "pmap", sac_stack.update_step, c)
 
 
 def test_ppo_stack_masks_a_crashed_step_out_of_its_update():

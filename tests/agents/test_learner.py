@@ -11,9 +11,13 @@ import numpy as np
 import pytest
 
 from lfa_jax.agents import learner as learner_lib
-from lfa_jax.rl import losses
 from lfa_jax.nets import networks as nets
-from lfa_jax import rl
+from lfa_jax.agents import lfa_losses
+from lfa_jax.rl import losses
+from lfa_jax.rl import schedules
+from lfa_jax.rl import optim
+from lfa_jax.rl import frozen
+from lfa_jax.rl import guard
 
 from conftest import small_config
 
@@ -90,7 +94,7 @@ def test_ppo_update_changes_only_the_policy(learners, fresh_state, batches, host
   state = fresh_state(kind)
   before, rep_opt = host_copy(state.params), host_copy(state.rep_opt_state)
   rollout = batches.rollout(action_specs[kind])
-  state, metrics, (advantages, returns) = learners[kind].ppo_update(state, rollout)
+  state, metrics, (advantages, returns) = learners[kind].policy_update(state, rollout)
   assert_all_leaves_changed(groups(before, POLICY), groups(state.params, POLICY))
   assert_bitwise_equal(groups(before, REP), groups(state.params, REP))
   assert_bitwise_equal(rep_opt, state.rep_opt_state)
@@ -109,7 +113,7 @@ def test_ppo_update_changes_only_the_policy(learners, fresh_state, batches, host
 def test_ppo_update_rejects_a_ragged_rollout(learners, fresh_state, batches, action_specs):
   state = fresh_state("discrete")
   with pytest.raises(ValueError, match="divisible by train.minibatch"):
-    learners["discrete"].ppo_update(state, batches.rollout(action_specs["discrete"], t=5, n=3))
+    learners["discrete"].policy_update(state, batches.rollout(action_specs["discrete"], t=5, n=3))
 
 
 # ----------------------------------------------------------------------------- learning
@@ -127,7 +131,7 @@ def test_losses_decrease_on_a_fixed_batch(learners, fresh_state):
   rng = np.random.default_rng(0)
   obs = square_images(rng, 9)
   mask = np.ones(8, np.float32)
-  batch = losses.RepBatch(obs[:-1], rng.integers(0, 3, 8).astype(np.int32), obs[1:], mask)
+  batch = lfa_losses.RepBatch(obs[:-1], rng.integers(0, 3, 8).astype(np.int32), obs[1:], mask)
   state = fresh_state("discrete")
   history = []
   for _ in range(21):
@@ -145,7 +149,7 @@ def test_ppo_value_loss_decreases_on_a_fixed_rollout(learners, fresh_state, batc
   state = fresh_state("discrete")
   value_losses = []
   for _ in range(8):
-    state, metrics, _ = learners["discrete"].ppo_update(state, rollout)
+    state, metrics, _ = learners["discrete"].policy_update(state, rollout)
     value_losses.append(float(metrics["ppo/value_loss"]))
   assert value_losses[-1] < 0.9 * value_losses[0], value_losses
 
@@ -157,7 +161,7 @@ def test_ppo_update_stops_early_at_its_target_kl(fresh_state, batches, host_copy
   learner = learner_lib.Learner(config)
   state = fresh_state("discrete")
   before = host_copy(groups(state.params, POLICY))
-  state, metrics, _ = learner.ppo_update(state, batches.rollout(action_specs["discrete"]))
+  state, metrics, _ = learner.policy_update(state, batches.rollout(action_specs["discrete"]))
   assert float(metrics["ppo/kl_stop_frac"]) == 1.0
   assert_bitwise_equal(before, groups(state.params, POLICY))
   assert int(state.ppo_steps) == 1 and int(state.nonfinite_steps) == 0  # held back, not skipped as non-finite
@@ -170,7 +174,7 @@ def act_inputs(batches, spec, step: int):
   n = 4
   return dict(obs=batches.obs(n), prev_mu=batches.normal(n, 8), prev_action=batches.actions(spec, (n,)),
               is_first=np.array([True, False, step % 2 == 0, False]),
-              noise_scale=learner_lib.noise_scale(step * 1000, 10_000, 0.1, 0.01),
+              noise_scale=schedules.noise_scale(step * 1000, 10_000, 0.1, 0.01),
               key=jax.random.PRNGKey(step))
 
 
@@ -184,14 +188,14 @@ def test_no_recompiles(learners, fresh_state, batches, action_specs, count_compi
   data = [dict(rep=batches.rep(spec), policy=batches.policy(spec), rollout=batches.rollout(spec),
                act=act_inputs(batches, spec, i)) for i in range(3)]
   # The representation steps compile once per action kind; the discrete kind checks them.
-  names = ["ppo_update", "act"] + (["pretrain_step", "representation_update"] if kind == "discrete" else [])
+  names = ["policy_update", "act"] + (["pretrain_step", "representation_update"] if kind == "discrete" else [])
   steps = {name: getattr(learner, name) for name in names}
 
   def run_all(state, d):
     if "pretrain_step" in steps:
       state, _ = learner.pretrain_step(state, d["rep"])
       state, _ = learner.representation_update(state, d["rep"], d["policy"])
-    state, _, _ = learner.ppo_update(state, d["rollout"])
+    state, _, _ = learner.policy_update(state, d["rollout"])
     return state, learner.act(params, **d["act"])
 
   state, _ = run_all(state, data[0])
@@ -252,7 +256,7 @@ def test_nonfinite_ppo_update_is_skipped(learners, fresh_state, batches, host_co
   before = host_copy((state.params, state.rep_opt_state, state.policy_opt_state))
   rollout = batches.rollout(spec)
   rollout.rewards[:, :] = np.nan
-  state, metrics, _ = learner.ppo_update(state, rollout)
+  state, metrics, _ = learner.policy_update(state, rollout)
   assert int(metrics["nonfinite"]) == 1
   assert_bitwise_equal(before, (state.params, state.rep_opt_state, state.policy_opt_state))
   assert int(state.nonfinite_steps) == 1
@@ -265,7 +269,7 @@ def test_a_skipped_update_keeps_the_annealing_schedule(small_params, batches, ho
   spec = nets.ActionSpec("discrete", 3)
   cfg = small_config(q_head=True)
   cfg.optim.anneal_lr = cfg.optim.pretrain_anneal_lr = True
-  n_rl, n_pre = learner_lib.rl_updates(cfg), learner_lib.pretrain_updates(cfg)
+  n_rl, n_pre = schedules.rl_updates(cfg), learner_lib.pretrain_updates(cfg)
   assert n_rl > 1 and n_pre > 1
   learner = learner_lib.Learner(cfg)
 
@@ -277,9 +281,9 @@ def test_a_skipped_update_keeps_the_annealing_schedule(small_params, batches, ho
   # PPO: every minibatch of the first rollout is non-finite, so that update is skipped whole.
   bad = batches.rollout(spec)
   bad.rewards[:, :] = np.nan
-  state, metrics, _ = learner.ppo_update(fresh(), bad)
+  state, metrics, _ = learner.policy_update(fresh(), bad)
   assert int(metrics["nonfinite"]) == 1 and int(state.ppo_steps) == 1
-  state, metrics, _ = learner.ppo_update(state, batches.rollout(spec))
+  state, metrics, _ = learner.policy_update(state, batches.rollout(spec))
   assert int(metrics["nonfinite"]) == 0 and int(state.ppo_steps) == 2
   np.testing.assert_allclose(float(metrics["ppo/lr"]), cfg.optim.lr * (1.0 - 1.0 / n_rl), rtol=1e-6)
 
@@ -297,22 +301,22 @@ def test_a_skipped_update_keeps_the_annealing_schedule(small_params, batches, ho
   unannealed = host_copy(learner.pretrain_step(at_zero, rep)[0].params)
   assert_bitwise_equal(want, got)
   assert not all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(unannealed),
-                                                       jax.tree_util.tree_leaves(got)))  # the fraction shows
+                                                      jax.tree_util.tree_leaves(got)))  # the fraction shows
 
 
 def test_guarded_apply_keeps_params_and_optimizer_state_on_a_nonfinite_loss_or_gradient():
   """rl.guarded_apply, the guard every update step uses, on a two-leaf pytree (eager, no learner)."""
-  opt = learner_lib.make_optimizer({"max_grad_norm": 1.0, "lr": 0.1, "b1": 0.9, "b2": 0.999, "weight_decay": 0.0})
+  opt = optim.make_optimizer({"max_grad_norm": 1.0, "lr": 0.1, "b1": 0.9, "b2": 0.999, "weight_decay": 0.0})
   params = {"a": jnp.ones(3), "b": jnp.zeros(())}
   state = opt.init(params)
   grads = {"a": jnp.full(3, 0.5), "b": jnp.asarray(1.0)}
-  new, new_state, ok = rl.guarded_apply(opt, params, state, grads, jnp.asarray(2.0))
+  new, new_state, ok = guard.guarded_apply(opt, params, state, grads, jnp.asarray(2.0))
   assert bool(ok) and not np.array_equal(np.asarray(new["a"]), np.ones(3))
   for bad_grads, bad_loss in ((grads, jnp.asarray(np.nan)), (dict(grads, b=jnp.asarray(np.inf)), jnp.asarray(2.0))):
-    kept, kept_state, ok = rl.guarded_apply(opt, new, new_state, bad_grads, bad_loss)
+    kept, kept_state, ok = guard.guarded_apply(opt, new, new_state, bad_grads, bad_loss)
     assert not bool(ok)
     assert_bitwise_equal(jax.tree_util.tree_map(np.asarray, (new, new_state)), (kept, kept_state))
-  assert bool(rl.all_finite()) and not bool(rl.all_finite(jnp.ones(2), {"x": jnp.asarray([0.0, np.nan])}))
+  assert bool(guard.all_finite()) and not bool(guard.all_finite(jnp.ones(2), {"x": jnp.asarray([0.0, np.nan])}))
 
 
 # ----------------------------------------------------------------------------- acting
@@ -421,7 +425,7 @@ def test_ppo_ratio_is_one_on_the_acting_params(learners, small_params, batches, 
 
 
 def test_noise_scale_schedule():
-  values = [learner_lib.noise_scale(s, 1000, 0.1, 0.01) for s in (0, 500, 1000, 5000)]
+  values = [schedules.noise_scale(s, 1000, 0.1, 0.01) for s in (0, 500, 1000, 5000)]
   for v in values:
     chex.assert_shape(v, ())
     chex.assert_type(v, jnp.float32)
@@ -510,7 +514,7 @@ def test_anneal_lr_runs_update_k_at_its_fraction_of_lr(small_params, batches, ho
   before = host_copy(small_params["discrete"])
   base = small_config(q_head=True)
   base.optim.weight_decay = 0.1
-  n = learner_lib.rl_updates(base)
+  n = schedules.rl_updates(base)
   assert n == -(-(base.train.total_steps - base.train.pretrain_steps) // (base.train.num_envs * base.train.rollout_len))
   k = n // 2
   assert 0 < k < n
@@ -524,7 +528,7 @@ def test_anneal_lr_runs_update_k_at_its_fraction_of_lr(small_params, batches, ho
     state = state.replace(ppo_steps=jnp.asarray(k, jnp.int32))
     trees = (jax.tree_util.tree_structure(state.rep_opt_state), jax.tree_util.tree_structure(state.policy_opt_state))
     stage1, _ = learner.pretrain_step(jax.tree_util.tree_map(jnp.copy, state), batch)
-    state, ppo_metrics, _ = learner.ppo_update(state, rollout)
+    state, ppo_metrics, _ = learner.policy_update(state, rollout)
     state, rep_metrics = learner.representation_update(state, batch, policy)
     assert int(ppo_metrics["nonfinite"]) == 0 and int(rep_metrics["nonfinite"]) == 0
     assert (jax.tree_util.tree_structure(state.rep_opt_state), jax.tree_util.tree_structure(state.policy_opt_state)) == trees
@@ -546,20 +550,20 @@ def test_anneal_lr_runs_update_k_at_its_fraction_of_lr(small_params, batches, ho
 
 
 def test_lr_fraction_goes_linearly_from_one_to_one_over_n():
-  cfg = rl.freeze_config(small_config())
-  assert float(learner_lib.lr_fraction(5, cfg)) == 1.0  # off by default
+  cfg = frozen.freeze_config(small_config())
+  assert float(schedules.lr_fraction(5, cfg)) == 1.0  # off by default
   cfg["optim"]["anneal_lr"] = True
   t = cfg["train"]
   t["total_steps"] = t["pretrain_steps"] + 10 * t["num_envs"] * t["rollout_len"] - 1  # a last, partial rollout
-  n = learner_lib.rl_updates(cfg)
+  n = schedules.rl_updates(cfg)
   assert n == 10
-  got = np.array([float(learner_lib.lr_fraction(k, cfg)) for k in range(n + 3)])
+  got = np.array([float(schedules.lr_fraction(k, cfg)) for k in range(n + 3)])
   np.testing.assert_allclose(got[:n], 1.0 - np.arange(n) / n, rtol=1e-6)
   np.testing.assert_allclose(got[n:], 1.0 / n, rtol=1e-6)  # clipped past the schedule, never 0 or negative
 
 
 def test_pretrain_lr_fraction_goes_linearly_over_stage_1s_planned_updates():
-  cfg = rl.freeze_config(small_config())
+  cfg = frozen.freeze_config(small_config())
   assert float(learner_lib.pretrain_lr_fraction(7, cfg)) == 1.0  # off by default
   cfg["optim"]["pretrain_anneal_lr"] = True
   t = cfg["train"]

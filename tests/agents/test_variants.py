@@ -26,9 +26,9 @@ from lfa_jax.agents import lfa as lfa_agent
 from lfa_jax.data.replay import ReplayBuffer
 from lfa_jax.envs import toy
 from lfa_jax.nets import networks as nets
-from lfa_jax.rl import losses
 from lfa_jax.run import layout, loop
 from lfa_jax.run import seeds as seeds_lib
+from lfa_jax.agents import lfa_losses
 
 REP = ("encoder", "decoder", "predictor")
 POLICY = ("actor", "critic")
@@ -159,13 +159,13 @@ def test_policy_input_and_predictor_shapes(stages, variant):
     chex.assert_shape(params.predictor["lstm_1"]["hi"]["kernel"], (LSTM_HIDDEN, LSTM_HIDDEN))
     chex.assert_shape(params.predictor["head"]["kernel"], (LSTM_HIDDEN, D))
     batch = s["batch"]
-    assert isinstance(batch, losses.SeqRepBatch)
+    assert isinstance(batch, lfa_losses.SeqRepBatch)
     seqs = lfa_agent.num_sequences(s["config"])
     chex.assert_shape(batch.obs, (seqs, BPTT + 1, 24, 24, 1))
     chex.assert_shape([batch.actions, batch.mask], (seqs, BPTT))
   else:
     assert not spec.recurrent and set(params.predictor) == {"Dense_0", "Dense_1", "Dense_2"}
-    assert isinstance(s["batch"], losses.RepBatch)
+    assert isinstance(s["batch"], lfa_losses.RepBatch)
 
 
 def test_rnn_pred_acting_matches_the_sequence_model(stages):
@@ -248,8 +248,8 @@ def test_sequence_loss_masks_and_resets_at_episode_ends(rnn_params):
   k = 3  # obs k starts a new episode: pair (k-1, k) is masked, the carry restarts at step k
   mask = np.ones((1, 6), np.float32)
   mask[0, k - 1] = 0.0
-  loss, metrics = losses.sequence_prediction_loss(rnn_params, jnp.asarray(mu), jnp.asarray(actions),
-                                                  jnp.asarray(mask))
+  loss, metrics = lfa_losses.sequence_prediction_loss(rnn_params, jnp.asarray(mu), jnp.asarray(actions),
+                                                      jnp.asarray(mask))
   chex.assert_shape(loss, ())
   errs = []
   for lo, hi in ((0, k - 1), (k, 6)):  # pair ranges of each episode, each run from a zero carry
@@ -270,9 +270,9 @@ def test_sequence_loss_masks_and_resets_at_episode_ends(rnn_params):
   actions2[0, :k] = (actions2[0, :k] + 1) % 3
   second = np.zeros_like(mask)
   second[0, k:] = 1.0
-  l_a, _ = losses.sequence_prediction_loss(rnn_params, jnp.asarray(mu), jnp.asarray(actions), jnp.asarray(second))
-  l_b, _ = losses.sequence_prediction_loss(rnn_params, jnp.asarray(mu2), jnp.asarray(actions2),
-                                           jnp.asarray(second))
+  l_a, _ = lfa_losses.sequence_prediction_loss(rnn_params, jnp.asarray(mu), jnp.asarray(actions), jnp.asarray(second))
+  l_b, _ = lfa_losses.sequence_prediction_loss(rnn_params, jnp.asarray(mu2), jnp.asarray(actions2),
+                                               jnp.asarray(second))
   np.testing.assert_allclose(l_a, l_b, rtol=1e-6)
 
 
@@ -282,8 +282,8 @@ def test_sequence_loss_gradient_reaches_every_lstm_param_through_time(rnn_params
   mask[0, 2] = 0.0
 
   def loss_fn(predictor, mu):
-    return losses.sequence_prediction_loss(rnn_params.replace(predictor=predictor), mu, jnp.asarray(actions),
-                                           jnp.asarray(mask))[0]
+    return lfa_losses.sequence_prediction_loss(rnn_params.replace(predictor=predictor), mu, jnp.asarray(actions),
+                                               jnp.asarray(mask))[0]
 
   g_params, g_mu = jax.grad(loss_fn, argnums=(0, 1))(rnn_params.predictor, jnp.asarray(mu))
   chex.assert_trees_all_equal_shapes(g_params, rnn_params.predictor)
@@ -311,8 +311,8 @@ def test_representation_update_trains_the_lstm_only_in_the_rep_group(rnn_params)
   rng = np.random.default_rng(0)
   mask = np.ones((2, BPTT), np.float32)
   mask[1, 1] = 0.0
-  batch = losses.SeqRepBatch(rng.integers(0, 256, (2, BPTT + 1, 16, 16, 1)).astype(np.uint8),
-                             rng.integers(0, 3, (2, BPTT)).astype(np.int32), mask)
+  batch = lfa_losses.SeqRepBatch(rng.integers(0, 256, (2, BPTT + 1, 16, 16, 1)).astype(np.uint8),
+                                 rng.integers(0, 3, (2, BPTT)).astype(np.int32), mask)
   before = snapshot(state.params)
   state, metrics = learner.pretrain_step(state, batch)
   chex.assert_shape(metrics["pred/loss"], ())

@@ -13,12 +13,13 @@ import pytest
 
 from conftest import small_config
 from lfa_jax import envs
-from lfa_jax.analysis import diagnose, health
+from lfa_jax.agents import lfa_health
+from lfa_jax.analysis import diagnose
 from lfa_jax.envs import toy
 from lfa_jax.nets import networks as nets
-from lfa_jax.rl import losses
 from lfa_jax.run import evaluation
 from lfa_jax.run import seeds as seeds_lib
+from lfa_jax.agents import lfa_losses
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -29,11 +30,11 @@ def _toy_env_fn(size=32):
 
 @pytest.fixture(scope="module")
 def held():
-  return health.collect_frames(_toy_env_fn(), [11, 12], 96)
+  return lfa_health.collect_frames(_toy_env_fn(), [11, 12], 96)
 
 
 def test_collect_frames_is_fixed_by_its_seeds_and_marks_episode_ends(held):
-  again = health.collect_frames(_toy_env_fn(), [11, 12], 96)
+  again = lfa_health.collect_frames(_toy_env_fn(), [11, 12], 96)
   np.testing.assert_array_equal(held.obs, again.obs)
   np.testing.assert_array_equal(held.actions, again.actions)
   chex.assert_shape(held.obs, (96, 32, 32, 1))
@@ -41,22 +42,22 @@ def test_collect_frames_is_fixed_by_its_seeds_and_marks_episode_ends(held):
   # the last frame of each environment's block has no successor in the set
   assert not held.successor[47] and not held.successor[-1]
   assert held.successor.sum() >= 90
-  other = health.collect_frames(_toy_env_fn(), [13, 14], 96)
+  other = lfa_health.collect_frames(_toy_env_fn(), [13, 14], 96)
   assert not np.array_equal(held.obs, other.obs)
 
 
 def test_collect_frames_turns_a_missing_simulator_into_a_clear_error():
   def broken(seed):
     raise ImportError("vizdoom is not installed")
-  with pytest.raises(health.HealthError, match="vizdoom is not installed"):
-    health.collect_frames(broken, [1], 8)
+  with pytest.raises(lfa_health.HealthError, match="vizdoom is not installed"):
+    lfa_health.collect_frames(broken, [1], 8)
   with pytest.raises(ValueError, match="frames >= 2"):
-    health.collect_frames(_toy_env_fn(), [1], 1)
+    lfa_health.collect_frames(_toy_env_fn(), [1], 1)
 
 
 def test_health_seeds_are_apart_from_training_and_evaluation():
   c = small_config()
-  seeds = set(health.health_seeds(c.seed, 8))
+  seeds = set(lfa_health.health_seeds(c.seed, 8))
   assert not seeds & {seeds_lib.train_env_seed(c, i) for i in range(8)}
   assert not seeds & set(evaluation.env_seeds(c, "select"))
 
@@ -86,7 +87,7 @@ def _numpy_reference(params, held, recon, sigma):
 def test_measure_agrees_with_a_numpy_reference(held, recon):
   c = small_config()
   params = nets.init(jax.random.PRNGKey(3), held.obs.shape[1:], nets.ActionSpec("discrete", 3), c)
-  fig = health.measure(params, held, recon, 0.1)
+  fig = lfa_health.measure(params, held, recon, 0.1)
   ref = _numpy_reference(params, held, recon, 0.1)
   assert fig["frames"] == 96 and len(fig["kl_per_dim"]) == 8
   np.testing.assert_allclose(fig["kl_total"], ref["kl_total"], rtol=1e-4)
@@ -104,12 +105,12 @@ def test_measure_agrees_with_a_numpy_reference(held, recon):
 def _per_term_reference(params, batch, policy_batch, key, cfg):
   """Each term's encoder gradient by its own jax.grad, independent of the jacobian in `health`."""
   def term(i):
-    return lambda enc: health._loss_terms(enc, params, batch, policy_batch, key, cfg)[0][i]
-  names = health._loss_terms_names(params.spec, policy_batch is not None)
+    return lambda enc: lfa_health.loss_terms(enc, params, batch, policy_batch, key, cfg)[0][i]
+  names = lfa_health.loss_term_names(params.spec, policy_batch is not None)
   norm = lambda g: float(np.sqrt(sum(np.sum(np.square(x)) for x in jax.tree_util.tree_leaves(g))))
   out = {n: norm(jax.grad(term(i))(params.encoder)) for i, n in enumerate(names)}
-  out["total"] = norm(jax.grad(lambda enc: jnp.sum(health._loss_terms(enc, params, batch, policy_batch, key,
-                                                                      cfg)[0]))(params.encoder))
+  out["total"] = norm(jax.grad(lambda enc: jnp.sum(lfa_health.loss_terms(enc, params, batch, policy_batch, key,
+                                                                         cfg)[0]))(params.encoder))
   return out
 
 
@@ -118,22 +119,22 @@ def test_term_grad_norms_match_separate_gradients(small_params, batches):
   c = small_config()
   batch, pb = batches.rep(params.spec.action), batches.policy(params.spec.action)
   key = jax.random.PRNGKey(5)
-  got = health.term_grad_norms(params, batch, pb, key, c.loss)
+  got = lfa_health.term_grad_norms(params, batch, pb, key, c.loss)
   ref = _per_term_reference(params, batch, pb, key, c.loss.to_dict())
   assert set(k.split("/")[-1] for k in got if "grad_norm" in k) == set(ref)
   for name, value in ref.items():
     np.testing.assert_allclose(got[f"rep/grad_norm/{name}"], value, rtol=1e-3, atol=1e-6)
   # the weighted terms add up to the representation loss the learner minimises
-  terms, _ = health._loss_terms(params.encoder, params, batch, pb, key, c.loss.to_dict())
-  _, m = losses.representation_loss(params, batch, pb, key, c.loss)
-  terms = dict(zip(health._loss_terms_names(params.spec, True), np.asarray(terms)))
+  terms, _ = lfa_health.loss_terms(params.encoder, params, batch, pb, key, c.loss.to_dict())
+  _, m = lfa_losses.representation_loss(params, batch, pb, key, c.loss)
+  terms = dict(zip(lfa_health.loss_term_names(params.spec, True), np.asarray(terms)))
   np.testing.assert_allclose(terms["recon"], float(m["vae/recon_nll"]), rtol=1e-4)
   np.testing.assert_allclose(terms["kl"], c.loss.beta * float(m["vae/kl"]), rtol=1e-4)
   np.testing.assert_allclose(terms["pred"], c.loss.pred_coef * float(m["pred/loss"]), rtol=1e-4)
   policy = terms["policy_surrogate"] + terms["policy_value"] + terms["policy_entropy"]
   np.testing.assert_allclose(policy, c.loss.policy_coef * float(m["rep/policy_term"]), rtol=1e-4)
   # without a policy batch (Stage 1) there are no policy terms
-  stage1 = health.term_grad_norms(params, batch, None, key, c.loss)
+  stage1 = lfa_health.term_grad_norms(params, batch, None, key, c.loss)
   assert "rep/grad_norm/policy_surrogate" not in stage1 and "rep/grad_norm/recon" in stage1
 
 
@@ -141,7 +142,7 @@ def test_a_workdir_without_a_decoder_is_refused(tmp_path):
   c = small_config()
   c.algo = "ppo_stack"
   (tmp_path / "config.json").write_text(json.dumps(c.to_dict()))
-  with pytest.raises(health.HealthError, match="no decoder"):
+  with pytest.raises(lfa_health.HealthError, match="no decoder"):
     diagnose.saved_health(tmp_path)
   out = subprocess.run([sys.executable, str(ROOT / "bin" / "health.py"), "--workdir", str(tmp_path)],
                        capture_output=True, text=True, cwd=ROOT)

@@ -3,7 +3,7 @@
 A collapsed VAE (posterior = prior, decoder = the mean frame) trains without errors, so
 only its health figures show it. This trains the VAE and predictor from scratch on
 random-policy frames of the real simulator, at a reduced size (48x48 frames, three conv
-layers), and measures them on held-out frames of other episodes (`lfa_jax.analysis.health`).
+layers), and measures them on held-out frames of other episodes (`lfa_jax.agents.lfa_health`).
 The default representation settings pass; the paper's Bernoulli likelihood on raw
 pixels (`OLD_SETTINGS`) collapses at this budget and fails the same bar:
 
@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from lfa_jax import envs
-from lfa_jax.analysis import diagnose, health
+from lfa_jax.agents import lfa_health
+from lfa_jax.analysis import diagnose
 from lfa_jax.config import default_config
 from lfa_jax.run import seeds as seeds_lib
 
@@ -50,12 +51,12 @@ def stage1_health(config, updates: int = UPDATES, train_frames: int = 2048, held
   """Pre-trains a fresh VAE + predictor for `updates` batches of random-policy pairs; its health figures."""
   env_fn = envs.make_env_fn(config)
   seeds = [seeds_lib.train_env_seed(config, i) for i in range(int(config.train.num_envs))]
-  train = health.collect_frames(env_fn, seeds, train_frames)
-  held = health.collect_frames(env_fn, health.health_seeds(config.seed, config.train.num_envs), held_frames)
+  train = lfa_health.collect_frames(env_fn, seeds, train_frames)
+  held = lfa_health.collect_frames(env_fn, lfa_health.health_seeds(config.seed, config.train.num_envs), held_frames)
   for _, state, m, _ in diagnose.pretrain_on_frames(config, train, updates):
     pass
   jax.block_until_ready(m)
-  return health.measure(state.params, held, config.loss.recon, float(config.loss.recon_sigma))
+  return lfa_health.measure(state.params, held, config.loss.recon, float(config.loss.recon_sigma))
 
 
 @pytest.mark.slow

@@ -10,6 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from lfa_jax import envs
+from lfa_jax.envs import doom
 
 DOOM = ("takecover", "defendline")
 OBS_SHAPES = {"carracing": (96, 96, 3), "takecover": (96, 96, 1),
@@ -231,7 +232,7 @@ def _raw_doom(screen_format):
   vzd = pytest.importorskip("vizdoom")
   game = vzd.DoomGame()
   game.load_config(os.path.join(vzd.scenarios_path, "take_cover.cfg"))
-  game.set_doom_config_path(envs._DOOM_INI)
+  game.set_doom_config_path(doom.DOOM_INI)
   game.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
   game.set_screen_format(screen_format)
   game.set_window_visible(False)
@@ -462,7 +463,7 @@ def _scripted_doom(monkeypatch, death_tic=None, **kwargs):
   fake = type("vizdoom", (), {"DoomGame": game, "scenarios_path": "/nowhere",
                               "ScreenResolution": type("R", (), {"RES_160X120": 0}),
                               "ScreenFormat": type("F", (), {"RGB24": 0}), "Mode": type("M", (), {"PLAYER": 0})})
-  monkeypatch.setattr(envs, "_import_vizdoom", lambda: fake)
+  monkeypatch.setattr(doom, "import_vizdoom", lambda: fake)
   return envs.DoomEnv("scripted.cfg", ("MOVE_LEFT", "MOVE_RIGHT"), image_size=8, **kwargs)
 
 
@@ -498,7 +499,7 @@ def test_doom_timeout_matches_the_engines_episode_length():
   vzd = pytest.importorskip("vizdoom")
   game = vzd.DoomGame()
   game.load_config(os.path.join(vzd.scenarios_path, "take_cover.cfg"))
-  game.set_doom_config_path(envs._DOOM_INI)  # not ./_vizdoom.ini
+  game.set_doom_config_path(doom.DOOM_INI)  # not ./_vizdoom.ini
   game.set_window_visible(False)
   game.set_sound_enabled(False)
   game.set_episode_timeout(50)

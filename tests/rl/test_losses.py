@@ -1,4 +1,5 @@
-"""Tests for lfa_jax.rl.losses: references for every loss, GAE, PPO clipping, gradient flow."""
+"""Tests for lfa_jax.rl.losses (GAE, the PPO loss) and lfa_jax.agents.lfa_losses (VAE, predictor, joint loss):
+references for every loss, PPO clipping, gradient flow."""
 
 import chex
 import jax
@@ -7,8 +8,9 @@ import numpy as np
 import pytest
 from scipy import special
 
-from lfa_jax.rl import losses
 from lfa_jax.nets import networks as nets
+from lfa_jax.agents import lfa_losses
+from lfa_jax.rl import losses
 
 LOSS_KEYS = ("beta", "recon", "pred_coef", "policy_coef", "stop_grad_target", "clip", "value_coef",
              "entropy_coef", "normalize_advantages", "q_coef")
@@ -27,7 +29,7 @@ def test_gaussian_kl_against_monte_carlo():
   """KL(q || N(0, I)) = E_q[log q(z) - log p(z)], estimated from 200k samples of z ~ q."""
   mu = np.array([[0.0, 0.0, 0.0], [1.0, -2.0, 0.5], [0.3, 0.1, -0.7]])
   logvar = np.array([[0.0, 0.0, 0.0], [-1.0, 0.5, 0.0], [1.2, -2.0, 0.3]])
-  kl = np.asarray(losses.gaussian_kl(jnp.asarray(mu, jnp.float32), jnp.asarray(logvar, jnp.float32)))
+  kl = np.asarray(lfa_losses.gaussian_kl(jnp.asarray(mu, jnp.float32), jnp.asarray(logvar, jnp.float32)))
   chex.assert_shape(kl, (3,))
   rng = np.random.default_rng(0)
   n = 200_000
@@ -45,7 +47,7 @@ def test_gaussian_kl_against_monte_carlo():
 
 def test_gaussian_kl_shape_check():
   with pytest.raises(AssertionError):
-    losses.gaussian_kl(jnp.zeros((2, 3)), jnp.zeros((2, 4)))
+    lfa_losses.gaussian_kl(jnp.zeros((2, 3)), jnp.zeros((2, 4)))
 
 
 @pytest.mark.parametrize("kind", ["bce", "mse"])
@@ -55,7 +57,7 @@ def test_reconstruction_nll_reference(kind):
   logits[0, 0, 0] = [60.0, -60.0]  # saturated: the BCE must stay finite
   target = rng.uniform(size=(3, 4, 4, 2)).astype(np.float32)
   target[0, 0, 0] = [0.0, 1.0]
-  got = losses.reconstruction_nll(jnp.asarray(logits), jnp.asarray(target), kind)
+  got = lfa_losses.reconstruction_nll(jnp.asarray(logits), jnp.asarray(target), kind)
   chex.assert_shape(got, (3,))
   chex.assert_tree_all_finite(got)
   x, t = logits.astype(np.float64), target.astype(np.float64)
@@ -68,19 +70,19 @@ def test_reconstruction_nll_reference(kind):
 
 def test_reconstruction_nll_unknown_kind():
   with pytest.raises(ValueError, match="bce.*mse"):
-    losses.reconstruction_nll(jnp.zeros((1, 2, 2, 1)), jnp.zeros((1, 2, 2, 1)), "l1")
+    lfa_losses.reconstruction_nll(jnp.zeros((1, 2, 2, 1)), jnp.zeros((1, 2, 2, 1)), "l1")
 
 
 def test_vae_loss_is_nll_plus_beta_kl(small_params, batches):
   params = small_params["discrete"]
   obs = batches.obs(4)
   key = jax.random.PRNGKey(3)
-  loss, (metrics, mu) = losses.vae_loss(params, obs, key, beta=0.5, recon="bce")
+  loss, (metrics, mu) = lfa_losses.vae_loss(params, obs, key, beta=0.5, recon="bce")
   mu_ref, logvar = nets.encode(params, obs)
   chex.assert_trees_all_close(mu, mu_ref)
   z = mu_ref + jnp.exp(0.5 * logvar) * jax.random.normal(key, mu_ref.shape)
-  nll = losses.reconstruction_nll(nets.decode_logits(params, z), obs.astype(np.float32) / 255.0, "bce")
-  kl = losses.gaussian_kl(mu_ref, logvar)
+  nll = lfa_losses.reconstruction_nll(nets.decode_logits(params, z), obs.astype(np.float32) / 255.0, "bce")
+  kl = lfa_losses.gaussian_kl(mu_ref, logvar)
   np.testing.assert_allclose(metrics["vae/recon_nll"], jnp.mean(nll), rtol=1e-5)
   np.testing.assert_allclose(metrics["vae/kl"], jnp.mean(kl), rtol=1e-5)
   np.testing.assert_allclose(loss, jnp.mean(nll) + 0.5 * jnp.mean(kl), rtol=1e-5)
@@ -95,15 +97,15 @@ def test_prediction_loss_masked_mean(small_params, batches):
   mu_t, mu_tp1 = batches.normal(5, 8), batches.normal(5, 8)
   action = batches.actions(params.spec.action, (5,))
   mask = np.array([1, 0, 1, 1, 0], np.float32)
-  loss, metrics = losses.prediction_loss(params, mu_t, action, mu_tp1, mask)
+  loss, metrics = lfa_losses.prediction_loss(params, mu_t, action, mu_tp1, mask)
   err = np.sum((np.asarray(nets.predict(params, mu_t, action)) - mu_tp1) ** 2, axis=-1)
   np.testing.assert_allclose(loss, err[mask == 1].mean(), rtol=1e-5)
   assert metrics["pred/loss"] == loss
   # Masked pairs (across an episode end) do not matter, whatever their target.
   moved = mu_tp1.copy()
   moved[mask == 0] += 100.0
-  np.testing.assert_allclose(losses.prediction_loss(params, mu_t, action, moved, mask)[0], loss, rtol=1e-6)
-  empty, _ = losses.prediction_loss(params, mu_t, action, mu_tp1, np.zeros(5, np.float32))
+  np.testing.assert_allclose(lfa_losses.prediction_loss(params, mu_t, action, moved, mask)[0], loss, rtol=1e-6)
+  empty, _ = lfa_losses.prediction_loss(params, mu_t, action, mu_tp1, np.zeros(5, np.float32))
   assert float(empty) == 0.0
 
 
@@ -116,7 +118,7 @@ def test_prediction_target_is_stop_gradient(small_params, batches):
     p = params.replace(encoder=encoder)
     mu_t = jax.lax.stop_gradient(nets.encode(p, batch.obs)[0])  # only the target path stays open
     mu_tp1, _ = nets.encode(p, batch.next_obs)
-    return losses.prediction_loss(p, mu_t, batch.actions, mu_tp1, batch.mask, stop_grad_target)[0]
+    return lfa_losses.prediction_loss(p, mu_t, batch.actions, mu_tp1, batch.mask, stop_grad_target)[0]
 
   stopped = jax.grad(via_target)(params.encoder, True)
   open_ = jax.grad(via_target)(params.encoder, False)
@@ -310,19 +312,19 @@ def test_representation_loss_is_the_weighted_sum(small_params, batches, config):
   batch, policy_batch = batches.rep(spec), batches.policy(spec)
   cfg = loss_cfg(config, pred_coef=0.7, policy_coef=0.3)
   key = jax.random.PRNGKey(5)
-  total, metrics = losses.representation_loss(params, batch, policy_batch, key, cfg)
+  total, metrics = lfa_losses.representation_loss(params, batch, policy_batch, key, cfg)
   expected = metrics["vae/loss"] + 0.7 * metrics["pred/loss"] + 0.3 * metrics["rep/policy_term"]
   np.testing.assert_allclose(total, expected, rtol=1e-6)
   assert metrics["rep/loss"] == total
   # The VAE part is the VAE loss; the policy term is PPO on [mu recomputed, zhat as acted].
-  vae, _ = losses.vae_loss(params, batch.obs, key, cfg["beta"], cfg["recon"])
+  vae, _ = lfa_losses.vae_loss(params, batch.obs, key, cfg["beta"], cfg["recon"])
   np.testing.assert_allclose(metrics["vae/loss"], vae, rtol=1e-6)
   mu_p, _ = nets.encode(params, policy_batch.obs)
   x = nets.policy_input(params.spec, mu_p, policy_batch.zhat)
   ppo, _ = losses.ppo_loss_from_config(params, losses.PPOBatch(x, *policy_batch[2:]), cfg)
   np.testing.assert_allclose(metrics["rep/policy_term"], ppo, rtol=1e-5)
   # Stage 1 (no rollout): no policy term.
-  total_1, metrics_1 = losses.representation_loss(params, batch, None, key, cfg)
+  total_1, metrics_1 = lfa_losses.representation_loss(params, batch, None, key, cfg)
   assert "rep/policy_term" not in metrics_1
   np.testing.assert_allclose(total_1, metrics["vae/loss"] + 0.7 * metrics["pred/loss"], rtol=1e-6)
 
@@ -333,15 +335,15 @@ def test_rep_critic_scale_weights_only_the_critic_regression_of_the_policy_term(
   spec = params.spec.action
   policy_batch = batches.policy(spec)
   base = loss_cfg(config, value_coef=0.5, q_coef=0.0)
-  full, m = losses.policy_term(params, policy_batch, dict(base, rep_critic_scale=1.0))
+  full, m = lfa_losses.policy_term(params, policy_batch, dict(base, rep_critic_scale=1.0))
   assert float(m["ppo/value_loss"]) > 1e-6
   for scale in (0.0, 0.25, 3.0):
-    term, ms = losses.policy_term(params, policy_batch, dict(base, rep_critic_scale=scale))
+    term, ms = lfa_losses.policy_term(params, policy_batch, dict(base, rep_critic_scale=scale))
     expected = (m["ppo/policy_loss"] + scale * 0.5 * m["ppo/value_loss"] - base["entropy_coef"] * m["ppo/entropy"])
     np.testing.assert_allclose(term, expected, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(ms["ppo/value_loss"], m["ppo/value_loss"], rtol=1e-6)
   # Without the key, the policy term is the scale-1 one.
-  default, _ = losses.policy_term(params, policy_batch, base)
+  default, _ = lfa_losses.policy_term(params, policy_batch, base)
   np.testing.assert_allclose(default, full, rtol=1e-6)
 
 
@@ -356,7 +358,7 @@ def test_policy_term_reaches_only_the_encoder_linearly(small_params, batches, co
   @jax.jit
   def grads(params, coef):
     cfg = dict(base, policy_coef=coef)
-    return jax.grad(lambda p: losses.representation_loss(p, batch, policy_batch, key, cfg)[0])(params)
+    return jax.grad(lambda p: lfa_losses.representation_loss(p, batch, policy_batch, key, cfg)[0])(params)
 
   g0, g1, gc = grads(params, 0.0), grads(params, 1.0), grads(params, 0.37)
   # The policy term moves the encoder, and linearly in its coefficient.

@@ -1,4 +1,5 @@
-"""Tests for lfa_jax.rl.ppo_update's early stop at a target KL, against a plain-Python loop over the minibatches."""
+"""Tests for lfa_jax.rl.ppo.train_on_rollout's early stop at a target KL, against a plain-Python loop over the
+minibatches."""
 
 import chex
 import jax
@@ -7,9 +8,9 @@ import numpy as np
 import optax
 import pytest
 
-from lfa_jax import rl
-from lfa_jax.agents import learner as learner_lib
 from lfa_jax.rl import losses
+from lfa_jax.rl.rollout import PPORollout
+from lfa_jax.rl import ppo
 
 T, N, X, ACTIONS = 8, 4, 5, 3
 EPOCHS, MINIBATCH = 3, 8
@@ -38,7 +39,7 @@ def problem(seed: int = 0):
   x = jnp.asarray(rng.normal(size=(T, N, X)), jnp.float32)
   actions = jnp.asarray(rng.integers(0, ACTIONS, size=(T, N)), jnp.int32)
   logp = jnp.take_along_axis(log_policy(params, x), actions[..., None], axis=-1)[..., 0]
-  rollout = learner_lib.Rollout(
+  rollout = PPORollout(
       x=x, actions=actions, logp=logp, values=jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
       rewards=jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
       discounts=jnp.full((T, N), 0.99, jnp.float32), last_value=jnp.zeros(N, jnp.float32))
@@ -47,8 +48,9 @@ def problem(seed: int = 0):
 
 def run(target_kl: float, seed: int = 0):
   params, opt, rollout = problem(seed)
-  update = jax.jit(lambda p, s, k: rl.ppo_update(softmax_policy_loss, opt, p, s, k, rollout.x, rollout, lam=0.95,
-                                                 epochs=EPOCHS, minibatch=MINIBATCH, target_kl=target_kl))
+  update = jax.jit(lambda p, s, k: ppo.train_on_rollout(softmax_policy_loss, opt, p, s, k, rollout.x, rollout,
+                                                        lam=0.95, epochs=EPOCHS, minibatch=MINIBATCH,
+                                                        target_kl=target_kl))
   return update(params, opt.init(params), jax.random.PRNGKey(7))
 
 
@@ -56,7 +58,7 @@ def reference(target_kl: float, seed: int = 0):
   """The same update minibatch by minibatch in Python: (params, [approx_kl of each step seen], steps taken, metrics)."""
   params, opt, rollout = problem(seed)
   opt_state = opt.init(params)
-  advantages, returns = rl.gae_targets(rollout.rewards, rollout.discounts, rollout.values, rollout.last_value, 0.95)
+  advantages, returns = ppo.gae_targets(rollout.rewards, rollout.discounts, rollout.values, rollout.last_value, 0.95)
   flat = [a.reshape(T * N, *a.shape[2:]) for a in (rollout.x, rollout.actions, rollout.logp, advantages, returns)]
   kls, taken = [], []
   stopped = False

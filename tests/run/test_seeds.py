@@ -159,20 +159,23 @@ def _check_workdir(wd, state):
 def test_inactive_seed_keeps_its_state(seed_exec, small_params, batches, action_specs):
   from conftest import small_config
   from lfa_jax.agents import learner as learner_lib
-  from lfa_jax import rl
+  from lfa_jax.rl import frozen as frozen_lib
   cfg = small_config(q_head=True)
   spec = action_specs["discrete"]
   states = seeds_lib.stack([
       learner_lib.init_state(jax.random.PRNGKey(s), jax.tree_util.tree_map(jnp.array, small_params["discrete"]), cfg)
       for s in (1, 2)])
   before = jax.device_get(states)
-  frozen = rl.freeze_config(cfg)
-  steps = seeds_lib.SeedSteps(2, seed_exec, pretrain_step=lambda s, b: learner_lib.rep_step(s, b, None, frozen))
+  frozen = frozen_lib.freeze_config(cfg)
+  steps = seeds_lib.SeedSteps(2, seed_exec)
+  pretrain_step = steps.step(lambda s, b: learner_lib.rep_step(s, b, None, frozen))
   assert steps.seed_exec == seed_exec
   batch = seeds_lib.np_stack([batches.rep(spec), batches.rep(spec)])
   with pytest.raises(ValueError, match="active must be bool"):
     steps.active(np.array([True, False, True]))
-  states, m = steps.pretrain_step(states, batch, active=np.array([True, False]))
+  with pytest.raises(ValueError, match="active must be bool"):
+    pretrain_step(states, batch, active=np.array([True]))
+  states, m = pretrain_step(states, batch, active=np.array([True, False]))
   after = jax.device_get(states)
   assert int(after.rep_steps[0]) == 1 and int(after.rep_steps[1]) == 0
   for a, b in zip(jax.tree_util.tree_leaves(after), jax.tree_util.tree_leaves(before)):
