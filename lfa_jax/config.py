@@ -10,7 +10,7 @@ read through `from_saved`, which holds it to every key of the default, no more a
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping
 
 import ml_collections
 

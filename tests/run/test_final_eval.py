@@ -15,7 +15,7 @@ from lfa_jax import agents
 from lfa_jax import cli
 from lfa_jax.presets import load_config_file
 from lfa_jax.run import checkpoint as ckpt_lib
-from lfa_jax.run import evaluate, evaluation, layout, loop
+from lfa_jax.run import evaluate, evaluation, loop
 from lfa_jax.run import seeds as seeds_lib
 
 ROOT = Path(__file__).resolve().parents[2]
