@@ -32,7 +32,8 @@ from lfa_jax import cli
 from lfa_jax import config as config_lib
 from lfa_jax import hardware
 from lfa_jax.agents import learner as learner_lib
-from lfa_jax.rl import losses
+from lfa_jax.data import batches
+from lfa_jax.rl import rollout as rollout_lib
 from lfa_jax.nets import networks as nets
 
 PATHS = {  # name -> (conv_impl, compute_dtype)
@@ -76,12 +77,12 @@ def _setup(channels, path, policy_batch, discrete=True):
 
 def _batches(channels, policy_batch, rng, d=32):
   obs = rng.integers(0, 256, (256, 96, 96, channels), dtype=np.uint8)
-  rep = losses.RepBatch(obs, rng.integers(0, 2, 256).astype(np.int32),
+  rep = batches.RepBatch(obs, rng.integers(0, 2, 256).astype(np.int32),
                         rng.integers(0, 256, (256, 96, 96, channels), dtype=np.uint8), np.ones(256, np.float32))
   pol = None
   if policy_batch:
     p = policy_batch
-    pol = losses.PolicyObsBatch(obs[:p], rng.normal(size=(p, d)).astype(np.float32), rng.integers(0, 2, p).astype(np.int32),
+    pol = batches.PolicyObsBatch(obs[:p], rng.normal(size=(p, d)).astype(np.float32), rng.integers(0, 2, p).astype(np.int32),
                                 np.full(p, -0.69, np.float32), rng.normal(size=p).astype(np.float32),
                                 rng.normal(size=p).astype(np.float32))
   return rep, pol
@@ -122,14 +123,14 @@ def measure(channels, paths, policy_batch: int, repeats: int, rep_every: int) ->
               max(repeats, 20))
         if ppo_ms is None:
           T, N = 256, 8
-          ro = learner_lib.Rollout(
+          ro = rollout_lib.PPORollout(
               x=rng.normal(size=(T, N, 64)).astype(np.float32), actions=rng.integers(0, 2, (T, N)).astype(np.int32),
               logp=np.full((T, N), -0.69, np.float32), values=rng.normal(size=(T, N)).astype(np.float32),
               rewards=np.ones((T, N), np.float32), discounts=np.full((T, N), 0.99, np.float32),
               last_value=np.zeros(N, np.float32))
 
           def ppo_step():
-            box["s"], m, _ = learner.ppo_update(box["s"], ro)
+            box["s"], m, _ = learner.policy_update(box["s"], ro)
             jax.block_until_ready(m)
 
           ppo_ms = _median_ms(ppo_step, repeats)

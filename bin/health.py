@@ -11,7 +11,7 @@ for this encoder and environment.
 
 Prints KL (total), active units, the share of the mean-frame-to-perfect NLL gap that the
 reconstruction closes (at z = mu and at a posterior sample), pixel R^2 and the predictor's
-error against copying the latent (lfa_jax/analysis/health.py defines each). The grid shows frames,
+error against copying the latent (lfa_jax/agents/lfa_health.py defines each). The grid shows frames,
 their reconstructions, the next frames and the decoded predictions of them.
 `lfa_jax.analysis.diagnose.workdir_health` does it.
 """

@@ -4,7 +4,7 @@
 Each setting is a list of config overrides applied to `--config`; every setting trains a
 fresh VAE + predictor with `pretrain_step` for `--updates` batches of replay pairs drawn
 from the same random-policy frames, and is measured on the same held-out frames
-(`lfa_jax.analysis.health`) every `--every` updates. Prints one table and writes JSON
+(`lfa_jax.agents.lfa_health`) every `--every` updates. Prints one table and writes JSON
 (`lfa_jax.analysis.diagnose.stage1_levers`).
 
   python bin/rep_levers.py --config configs/experiment.py:takecover,cpu --updates 300 --every 100 \

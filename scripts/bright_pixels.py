@@ -14,7 +14,7 @@ import argparse
 import jax.numpy as jnp
 import numpy as np
 
-from lfa_jax.analysis import health
+from lfa_jax.agents import lfa_health as health
 from lfa_jax.nets import networks as nets
 from lfa_jax import agents
 from lfa_jax.run import export

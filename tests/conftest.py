@@ -61,8 +61,9 @@ if os.environ.get(_XLA_CACHE_VAR) != "0":
 
 from lfa_jax import config as config_lib  # noqa: E402  (after the rank-promotion switch)
 from lfa_jax.agents import learner as learner_lib  # noqa: E402
+from lfa_jax.data import batches  # noqa: E402
 from lfa_jax.nets import networks as nets  # noqa: E402
-from lfa_jax.rl import losses  # noqa: E402
+from lfa_jax.rl import rollout as rollout_lib  # noqa: E402
 
 
 def pytest_unconfigure(config):
@@ -196,24 +197,24 @@ class Batches:
   def normal(self, *shape: int, offset: float = 0.0) -> np.ndarray:
     return (self.rng.normal(size=shape) + offset).astype(np.float32)
 
-  def rep(self, spec: nets.ActionSpec, size: int = REP_BATCH) -> losses.RepBatch:
+  def rep(self, spec: nets.ActionSpec, size: int = REP_BATCH) -> batches.RepBatch:
     """uint8 replay pairs [size, 16, 16, 1]; the last pair is masked (it straddles an episode end)."""
     mask = np.ones(size, np.float32)
     mask[-1] = 0.0
-    return losses.RepBatch(self.obs(size), self.actions(spec, (size,)), self.obs(size), mask)
+    return batches.RepBatch(self.obs(size), self.actions(spec, (size,)), self.obs(size), mask)
 
-  def policy(self, spec: nets.ActionSpec, size: int = POLICY_BATCH, latent_dim: int = 8) -> losses.PolicyObsBatch:
+  def policy(self, spec: nets.ActionSpec, size: int = POLICY_BATCH, latent_dim: int = 8) -> batches.PolicyObsBatch:
     """Rollout samples for the policy term of the representation loss."""
-    return losses.PolicyObsBatch(
+    return batches.PolicyObsBatch(
         obs=self.obs(size), zhat=self.normal(size, latent_dim), actions=self.actions(spec, (size,)),
         logp=self.normal(size, offset=-1.0), advantages=self.normal(size), returns=self.normal(size))
 
   def rollout(self, spec: nets.ActionSpec, t: int = ROLLOUT_T, n: int = ROLLOUT_N,
-              x_dim: int = 16) -> learner_lib.Rollout:
+              x_dim: int = 16) -> rollout_lib.PPORollout:
     """Time-major [t, n] rollout with some episode ends (discount 0) inside it."""
     discounts = np.where(self.rng.uniform(size=(t, n)) < 0.2, 0.0, 0.99).astype(np.float32)
     discounts[t // 2, 0] = 0.0
-    return learner_lib.Rollout(
+    return rollout_lib.PPORollout(
         x=self.normal(t, n, x_dim), actions=self.actions(spec, (t, n)), logp=self.normal(t, n, offset=-1.0),
         values=self.normal(t, n), rewards=self.normal(t, n), discounts=discounts, last_value=self.normal(n))
 

@@ -46,8 +46,6 @@ from lfa_jax.rl.schedules import linear_fraction, lr_fraction
 
 REP_GROUP = ("encoder", "decoder", "predictor")
 POLICY_GROUP = ("actor", "critic", "q")
-# The earlier name of `PPORollout` here, still imported from this module by entry points and test fixtures.
-Rollout = PPORollout
 
 
 @struct.dataclass
@@ -196,7 +194,6 @@ class Learner:
     self.pretrain_step = jax.jit(lambda s, b: rep_step(s, b, None, cfg), donate_argnums=0)
     self.representation_update = jax.jit(lambda s, b, p: rep_step(s, b, p, cfg), donate_argnums=0)
     self.policy_update = jax.jit(lambda s, r: policy_step(s, r, cfg), donate_argnums=0)
-    self.ppo_update = self.policy_update  # its earlier name, still called by bin/bench_learner.py
     self.act = make_act_fn(deterministic=False)
     self.act_deterministic = make_act_fn(deterministic=True)
 

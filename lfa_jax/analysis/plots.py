@@ -84,7 +84,7 @@ REP_KEYS = ("rep/kl_total", "rep/active_units", "rep/gap_closed_mu", "rep/gap_cl
 
 
 def rep(workdirs, out, title=None):
-  """The representation-health figures (rep/*, lfa_jax/analysis/health.py) over training, one panel each."""
+  """The representation-health figures (rep/*, lfa_jax/agents/lfa_health.py) over training, one panel each."""
   plt = _pyplot()
   fig, axes = plt.subplots(2, 3, figsize=(11, 5.6))
   found = False

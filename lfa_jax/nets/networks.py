@@ -331,14 +331,14 @@ def make_spec(obs_shape: Sequence[int], action_spec: ActionSpec | gym.Space, con
       init_action_mean=init_action_mean(net, action_spec),
       recurrent=config["variant"] == "rnn_pred",
       lstm_hidden=int(net["lstm_hidden"]),
-      input_norm=net.get("input_norm", "none"),
-      pred_residual=bool(net.get("pred_residual", False)),
+      input_norm=net["input_norm"],
+      pred_residual=bool(net["pred_residual"]),
   )
 
 
 def init_action_mean(net: Mapping[str, Any], action_spec: ActionSpec) -> tuple:
   """`net.init_action_mean` checked against the action space: () or one float per continuous dimension."""
-  mean = tuple(float(v) for v in net.get("init_action_mean", ()))
+  mean = tuple(float(v) for v in net["init_action_mean"])
   if mean and (action_spec.discrete or len(mean) != action_spec.size):
     raise ValueError(
         f"net.init_action_mean {mean} must be empty or give one value per dimension of a continuous action; "

@@ -9,7 +9,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from lfa_jax.data.batches import PolicyObsBatch, RepBatch  # noqa: F401  (LFA's, still imported from here)
 from lfa_jax.nets import networks as nets
 
 

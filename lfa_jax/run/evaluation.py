@@ -10,7 +10,7 @@ one purpose (docs/protocol.md):
             `SEED_SET_VERSION` holds dev episodes (`recorded_seed_set`);
   'report': s * 1000 + O + 2_000_000 + j, fresh seeds for the final figure of a frozen preset
             only; nothing is ever chosen by looking at them.
-All lie between the training seeds (s * 1000 + i) and the health seeds (`lfa_jax.analysis.health`).
+All lie between the training seeds (s * 1000 + i) and the health seeds (`lfa_jax.agents.lfa_health`).
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ from lfa_jax import envs
 from lfa_jax.agents import actor as actor_lib
 from lfa_jax.agents import learner as learner_lib
 from lfa_jax.agents import stack
-from lfa_jax.analysis import health, plots
+from lfa_jax.agents import lfa_health as health
+from lfa_jax.analysis import plots
 from lfa_jax.data import framestack
 from lfa_jax.nets import networks as nets
 from lfa_jax.run import evaluation, export

@@ -13,7 +13,7 @@ import pytest
 from flax import serialization
 
 from lfa_jax import agents
-from lfa_jax.analysis import health
+from lfa_jax.agents import lfa_health as health
 from lfa_jax.config import default_config
 from lfa_jax.presets import load_config_file
 from lfa_jax.run import checkpoint as ckpt_lib
