@@ -61,7 +61,7 @@ if os.environ.get(_XLA_CACHE_VAR) != "0":
 
 from lfa_jax import config as config_lib  # noqa: E402  (after the rank-promotion switch)
 from lfa_jax.agents import learner as learner_lib  # noqa: E402
-from lfa_jax.data import batches  # noqa: E402
+from lfa_jax.data import batches as batch_types  # noqa: E402  (a fixture is called batches)
 from lfa_jax.nets import networks as nets  # noqa: E402
 from lfa_jax.rl import rollout as rollout_lib  # noqa: E402
 
@@ -197,15 +197,15 @@ class Batches:
   def normal(self, *shape: int, offset: float = 0.0) -> np.ndarray:
     return (self.rng.normal(size=shape) + offset).astype(np.float32)
 
-  def rep(self, spec: nets.ActionSpec, size: int = REP_BATCH) -> batches.RepBatch:
+  def rep(self, spec: nets.ActionSpec, size: int = REP_BATCH) -> batch_types.RepBatch:
     """uint8 replay pairs [size, 16, 16, 1]; the last pair is masked (it straddles an episode end)."""
     mask = np.ones(size, np.float32)
     mask[-1] = 0.0
-    return batches.RepBatch(self.obs(size), self.actions(spec, (size,)), self.obs(size), mask)
+    return batch_types.RepBatch(self.obs(size), self.actions(spec, (size,)), self.obs(size), mask)
 
-  def policy(self, spec: nets.ActionSpec, size: int = POLICY_BATCH, latent_dim: int = 8) -> batches.PolicyObsBatch:
+  def policy(self, spec: nets.ActionSpec, size: int = POLICY_BATCH, latent_dim: int = 8) -> batch_types.PolicyObsBatch:
     """Rollout samples for the policy term of the representation loss."""
-    return batches.PolicyObsBatch(
+    return batch_types.PolicyObsBatch(
         obs=self.obs(size), zhat=self.normal(size, latent_dim), actions=self.actions(spec, (size,)),
         logp=self.normal(size, offset=-1.0), advantages=self.normal(size), returns=self.normal(size))
 
